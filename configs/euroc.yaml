@@ -1,0 +1,5 @@
+# EuRoC MAV (20 Hz, 752x480 grayscale, radial-tangential distortion; resized to 640x480).
+data:
+  stride: 1
+frontend:
+  init_min_parallax: 6.0

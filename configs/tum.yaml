@@ -1,0 +1,3 @@
+# TUM RGB-D (30 Hz, 640x480, intrinsics from the freiburg1/2/3 part of the folder name).
+frontend:
+  keyframe_threshold: 15.0

@@ -1,0 +1,3 @@
+"""mgslam: monocular Gaussian SLAM with language-extended loop closure."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,44 @@
+"""The ``mgslam`` command: a thin layer over the library, one module per subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from mgslam import __version__
+from mgslam.errors import MgslamError
+
+SUBCOMMANDS = ("run", "synth", "eval")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mgslam",
+        description="Monocular Gaussian SLAM: track a camera from RGB video, close loops with CLIP, "
+        "map with 3D Gaussians.",
+    )
+    parser.add_argument("--version", action="version", version=f"mgslam {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"mgslam.cli.{name}_cmd").register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        status = args.func(args)
+    except MgslamError as exc:
+        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mgslam {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(status or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

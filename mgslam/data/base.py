@@ -1,0 +1,97 @@
+"""What every dataset reader provides, and the shared image pre-processing."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mgslam.camera import Intrinsics
+from mgslam.data.frame import Frame
+from mgslam.errors import MgslamError
+from mgslam.eval.trajectory import Trajectory
+
+
+def load_rgb(path: str | Path) -> np.ndarray:
+    """An image file as RGB uint8 HxWx3 (grey images are replicated); MgslamError if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise MgslamError("image does not exist", path)
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        raise MgslamError("unreadable or corrupt image", path)
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    if image.shape[2] == 4:
+        image = image[:, :, :3]
+    return np.ascontiguousarray(image[:, :, ::-1])
+
+
+class ImagePreprocessor:
+    """Undistorts (where the camera has distortion) and resizes raw images to the output size."""
+
+    def __init__(self, raw: Intrinsics, width: int, height: int):
+        self.raw = raw
+        self.output = raw.undistorted().resized(width, height)
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None
+        if raw.is_distorted:
+            self._maps = cv2.initUndistortRectifyMap(
+                raw.K,
+                np.asarray(raw.distortion, dtype=np.float64),
+                None,
+                self.output.K,
+                (width, height),
+                cv2.CV_32FC1,
+            )
+
+    def __call__(self, image: np.ndarray, source: str | Path | None = None) -> np.ndarray:
+        h, w = image.shape[:2]
+        if (w, h) != (self.raw.width, self.raw.height):
+            raise MgslamError(
+                f"image is {w}x{h}, expected {self.raw.width}x{self.raw.height} like the sequence",
+                source,
+            )
+        if self._maps is not None:
+            return cv2.remap(image, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+        if (w, h) == (self.output.width, self.output.height):
+            return image
+        interp = cv2.INTER_AREA if w > self.output.width else cv2.INTER_LINEAR
+        return cv2.resize(image, (self.output.width, self.output.height), interpolation=interp)
+
+
+class SequenceReader(ABC):
+    """A dataset sequence: frames yielded lazily, resized to ``width`` x ``height``."""
+
+    kind: str = ""
+
+    def __init__(self, root: str | Path, width: int = 640, height: int = 480):
+        self.root = Path(root)
+        self.width = int(width)
+        self.height = int(height)
+
+    @property
+    def name(self) -> str:
+        """A short name for run folders."""
+        return self.root.resolve().name or "sequence"
+
+    @property
+    @abstractmethod
+    def intrinsics(self) -> Intrinsics:
+        """The intrinsics of the frames this reader yields (after undistortion and resizing)."""
+
+    @abstractmethod
+    def __len__(self) -> int:
+        """Number of frames."""
+
+    @abstractmethod
+    def __iter__(self) -> Iterator[Frame]:
+        """Frames in time order."""
+
+    def ground_truth(self) -> Trajectory | None:
+        """Camera-to-world ground-truth poses where the dataset has them."""
+        return None

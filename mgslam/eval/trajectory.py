@@ -1,0 +1,231 @@
+"""Trajectories: timestamps and camera-to-world poses; TUM, EuRoC and KITTI file formats."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mgslam.atomic import atomic_open
+from mgslam.errors import MgslamError
+from mgslam.geometry import invert_pose, quat_to_rot, rot_to_quat
+
+
+@dataclass
+class Trajectory:
+    """``timestamps`` (N,) in seconds and camera-to-world ``poses`` (N, 4, 4)."""
+
+    timestamps: np.ndarray
+    poses: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.timestamps = np.asarray(self.timestamps, dtype=np.float64).reshape(-1)
+        self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
+        if len(self.timestamps) != len(self.poses):
+            raise ValueError("timestamps and poses differ in length")
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.poses[:, :3, 3]
+
+    def subset(self, index: np.ndarray) -> Trajectory:
+        return Trajectory(self.timestamps[index], self.poses[index])
+
+    def path_length(self) -> float:
+        return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum())
+
+    def transformed(self, t: np.ndarray, scale: float = 1.0) -> Trajectory:
+        """Apply the similarity ``x -> s R x + t`` (``t`` a 4x4 rigid transform) to every pose."""
+        poses = self.poses.copy()
+        poses[:, :3, 3] *= scale
+        return Trajectory(self.timestamps, np.einsum("ij,njk->nik", t, poses))
+
+
+def _parse_rows(path: Path, columns: int, delimiter: str | None = None) -> tuple[np.ndarray, list[int]]:
+    """Numeric rows of a text file, skipping blank lines and '#' comments."""
+    if not path.is_file():
+        raise MgslamError("no such file" if not path.exists() else "not a file", path)
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MgslamError(f"cannot read: {exc}", path) from None
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split(delimiter) if delimiter else line.replace(",", " ").split()
+        if len(parts) != columns:
+            raise MgslamError(f"expected {columns} numbers, found {len(parts)}", path, number)
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise MgslamError(f"not a number in {line!r}", path, number) from None
+        if not np.all(np.isfinite(values)):
+            raise MgslamError("non-finite value", path, number)
+        rows.append(values)
+        lines.append(number)
+    if not rows:
+        raise MgslamError("no poses in file", path)
+    return np.asarray(rows), lines
+
+
+def _check_increasing(path: Path, stamps: np.ndarray, lines: list[int]) -> None:
+    bad = np.nonzero(np.diff(stamps) <= 0)[0]
+    if len(bad):
+        raise MgslamError("timestamps are not strictly increasing", path, lines[bad[0] + 1])
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """Read ``timestamp tx ty tz qx qy qz qw`` lines."""
+    path = Path(path)
+    rows, lines = _parse_rows(path, 8)
+    _check_increasing(path, rows[:, 0], lines)
+    quat = rows[:, 4:8]
+    norms = np.linalg.norm(quat, axis=1)
+    if np.any(norms < 1e-6):
+        raise MgslamError("zero quaternion", path, lines[int(np.argmin(norms))])
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = quat_to_rot(quat)
+    poses[:, :3, 3] = rows[:, 1:4]
+    return Trajectory(rows[:, 0], poses)
+
+
+def write_tum(path: str | Path, trajectory: Trajectory) -> None:
+    """Write a TUM trajectory file atomically."""
+    quat = rot_to_quat(trajectory.poses[:, :3, :3]) if len(trajectory) else np.zeros((0, 4))
+    with atomic_open(path) as handle:
+        handle.write("# timestamp tx ty tz qx qy qz qw\n")
+        for stamp, pose, q in zip(trajectory.timestamps, trajectory.poses, quat, strict=True):
+            t = pose[:3, 3]
+            handle.write(
+                f"{stamp:.6f} {t[0]:.9f} {t[1]:.9f} {t[2]:.9f} "
+                f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+            )
+
+
+def read_euroc_csv(path: str | Path, body_to_camera: np.ndarray | None = None) -> Trajectory:
+    """Read EuRoC ``state_groundtruth_estimate0/data.csv`` (ns, p xyz, q wxyz, ...) body poses.
+
+    ``body_to_camera`` is the sensor extrinsic T_BS; the result is then the camera's pose.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MgslamError("no such file", path)
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = [p for p in line.replace(",", " ").split()]
+        if len(parts) < 8:
+            raise MgslamError(f"expected at least 8 columns, found {len(parts)}", path, number)
+        try:
+            rows.append([float(p) for p in parts[:8]])
+        except ValueError:
+            raise MgslamError(f"not a number in {line[:60]!r}", path, number) from None
+        lines.append(number)
+    if not rows:
+        raise MgslamError("no poses in file", path)
+    data = np.asarray(rows)
+    stamps = data[:, 0] * 1e-9
+    _check_increasing(path, stamps, lines)
+    poses = np.tile(np.eye(4), (len(data), 1, 1))
+    poses[:, :3, :3] = quat_to_rot(data[:, [5, 6, 7, 4]])
+    poses[:, :3, 3] = data[:, 1:4]
+    if body_to_camera is not None:
+        poses = poses @ body_to_camera
+    return Trajectory(stamps, poses)
+
+
+def write_euroc_csv(path: str | Path, trajectory: Trajectory) -> None:
+    """Write poses in EuRoC's ground-truth csv layout (ns, p xyz, q wxyz)."""
+    quat = rot_to_quat(trajectory.poses[:, :3, :3])
+    with atomic_open(path) as handle:
+        handle.write("#timestamp [ns],p_x [m],p_y [m],p_z [m],q_w [],q_x [],q_y [],q_z []\n")
+        for stamp, pose, q in zip(trajectory.timestamps, trajectory.poses, quat, strict=True):
+            t = pose[:3, 3]
+            handle.write(
+                f"{int(round(stamp * 1e9))},{t[0]:.9f},{t[1]:.9f},{t[2]:.9f},"
+                f"{q[3]:.9f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f}\n"
+            )
+
+
+def read_kitti(path: str | Path, times: str | Path | None = None) -> Trajectory:
+    """Read KITTI pose files (12 numbers a line, a 3x4 camera-to-world matrix).
+
+    Timestamps come from ``times`` (one a line) where given, else the line index.
+    """
+    path = Path(path)
+    rows, _ = _parse_rows(path, 12)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+    if times is None:
+        stamps = np.arange(len(rows), dtype=np.float64)
+    else:
+        stamp_rows, stamp_lines = _parse_rows(Path(times), 1)
+        stamps = stamp_rows[:, 0]
+        if len(stamps) != len(rows):
+            raise MgslamError(f"{len(stamps)} timestamps for {len(rows)} poses", times)
+        _check_increasing(Path(times), stamps, stamp_lines)
+    return Trajectory(stamps, poses)
+
+
+def write_kitti(path: str | Path, trajectory: Trajectory) -> None:
+    """Write KITTI pose lines (3x4 row-major camera-to-world)."""
+    with atomic_open(path) as handle:
+        for pose in trajectory.poses:
+            handle.write(" ".join(f"{v:.9e}" for v in pose[:3, :4].reshape(-1)) + "\n")
+
+
+def read_euroc_cam_txt(path: str | Path) -> Trajectory:
+    """Read DPVO's EuRoC ground truth: ns, camera centre xyz, world-to-camera quaternion wxyz."""
+    path = Path(path)
+    rows, lines = _parse_rows(path, 8)
+    stamps = rows[:, 0] * 1e-9
+    _check_increasing(path, stamps, lines)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    r_cw = quat_to_rot(rows[:, [5, 6, 7, 4]])
+    poses[:, :3, :3] = np.swapaxes(r_cw, 1, 2)
+    poses[:, :3, 3] = rows[:, 1:4]
+    return Trajectory(stamps, poses)
+
+
+def read_trajectory(path: str | Path) -> Trajectory:
+    """Read a trajectory, detecting its format from the file's first data line.
+
+    Comma-separated: EuRoC csv; 12 numbers: KITTI; 8 numbers with nanosecond stamps: DPVO's
+    EuRoC camera ground truth; otherwise TUM.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MgslamError("no such file" if not path.exists() else "not a file", path)
+    first = ""
+    with open(path, errors="replace") as handle:
+        for raw in handle:
+            if raw.strip() and not raw.lstrip().startswith("#"):
+                first = raw.strip()
+                break
+    if not first:
+        raise MgslamError("no poses in file", path)
+    if "," in first:
+        return read_euroc_csv(path)
+    count = len(first.split())
+    if count == 12:
+        return read_kitti(path)
+    try:
+        nanoseconds = float(first.split()[0]) > 1e15
+    except ValueError:
+        nanoseconds = False
+    return read_euroc_cam_txt(path) if nanoseconds else read_tum(path)
+
+
+def relative_poses(poses: np.ndarray) -> np.ndarray:
+    """T_{i}^{-1} T_{i+1} for consecutive poses."""
+    return np.einsum("nij,njk->nik", invert_pose(poses[:-1]), poses[1:])
