@@ -45,27 +45,36 @@ class Trajectory:
         return Trajectory(self.timestamps, np.einsum("ij,njk->nik", t, poses))
 
 
-def _parse_rows(path: Path, columns: int, delimiter: str | None = None) -> tuple[np.ndarray, list[int]]:
-    """Numeric rows of a text file, skipping blank lines and '#' comments."""
+def _read_lines(path: Path) -> list[str]:
+    """Lines of a text file (a UTF-8 byte-order mark is skipped); MgslamError if unreadable."""
     if not path.is_file():
         raise MgslamError("no such file" if not path.exists() else "not a file", path)
-    rows: list[list[float]] = []
-    lines: list[int] = []
     try:
-        text = path.read_text()
+        return path.read_text(encoding="utf-8-sig").splitlines()
     except (OSError, UnicodeDecodeError) as exc:
         raise MgslamError(f"cannot read: {exc}", path) from None
-    for number, raw in enumerate(text.splitlines(), start=1):
+
+
+def _parse_rows(path: Path, columns: int, at_least: bool = False) -> tuple[np.ndarray, list[int]]:
+    """Numeric rows of a text file, skipping blank lines and '#' comments.
+
+    Rows hold exactly ``columns`` numbers (space or comma separated), or at least that many
+    when ``at_least`` is set (only the first ``columns`` are kept).
+    """
+    rows: list[list[float]] = []
+    lines: list[int] = []
+    for number, raw in enumerate(_read_lines(path), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        parts = line.split(delimiter) if delimiter else line.replace(",", " ").split()
-        if len(parts) != columns:
-            raise MgslamError(f"expected {columns} numbers, found {len(parts)}", path, number)
+        parts = line.replace(",", " ").split()
+        if len(parts) < columns or (len(parts) != columns and not at_least):
+            wanted = f"at least {columns}" if at_least else f"{columns}"
+            raise MgslamError(f"expected {wanted} numbers, found {len(parts)}", path, number)
         try:
-            values = [float(p) for p in parts]
+            values = [float(p) for p in parts[:columns]]
         except ValueError:
-            raise MgslamError(f"not a number in {line!r}", path, number) from None
+            raise MgslamError(f"not a number in {line[:80]!r}", path, number) from None
         if not np.all(np.isfinite(values)):
             raise MgslamError("non-finite value", path, number)
         rows.append(values)
@@ -75,10 +84,22 @@ def _parse_rows(path: Path, columns: int, delimiter: str | None = None) -> tuple
     return np.asarray(rows), lines
 
 
+def _check_quaternions(path: Path, quat: np.ndarray, lines: list[int]) -> None:
+    norms = np.linalg.norm(quat, axis=1)
+    if np.any(norms < 1e-6):
+        raise MgslamError("zero quaternion", path, lines[int(np.argmin(norms))])
+
+
 def _check_increasing(path: Path, stamps: np.ndarray, lines: list[int]) -> None:
-    bad = np.nonzero(np.diff(stamps) <= 0)[0]
+    """Timestamps must not decrease; repeated stamps are kept (real TUM and EuRoC files have
+    them, and evo accepts them)."""
+    bad = np.nonzero(np.diff(stamps) < 0)[0]
     if len(bad):
-        raise MgslamError("timestamps are not strictly increasing", path, lines[bad[0] + 1])
+        raise MgslamError(
+            f"timestamp {stamps[bad[0] + 1]:.9f} is earlier than the one before it",
+            path,
+            lines[bad[0] + 1],
+        )
 
 
 def read_tum(path: str | Path) -> Trajectory:
@@ -87,9 +108,7 @@ def read_tum(path: str | Path) -> Trajectory:
     rows, lines = _parse_rows(path, 8)
     _check_increasing(path, rows[:, 0], lines)
     quat = rows[:, 4:8]
-    norms = np.linalg.norm(quat, axis=1)
-    if np.any(norms < 1e-6):
-        raise MgslamError("zero quaternion", path, lines[int(np.argmin(norms))])
+    _check_quaternions(path, quat, lines)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = quat_to_rot(quat)
     poses[:, :3, 3] = rows[:, 1:4]
@@ -115,27 +134,10 @@ def read_euroc_csv(path: str | Path, body_to_camera: np.ndarray | None = None) -
     ``body_to_camera`` is the sensor extrinsic T_BS; the result is then the camera's pose.
     """
     path = Path(path)
-    if not path.is_file():
-        raise MgslamError("no such file", path)
-    rows: list[list[float]] = []
-    lines: list[int] = []
-    for number, raw in enumerate(path.read_text().splitlines(), start=1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = [p for p in line.replace(",", " ").split()]
-        if len(parts) < 8:
-            raise MgslamError(f"expected at least 8 columns, found {len(parts)}", path, number)
-        try:
-            rows.append([float(p) for p in parts[:8]])
-        except ValueError:
-            raise MgslamError(f"not a number in {line[:60]!r}", path, number) from None
-        lines.append(number)
-    if not rows:
-        raise MgslamError("no poses in file", path)
-    data = np.asarray(rows)
+    data, lines = _parse_rows(path, 8, at_least=True)
     stamps = data[:, 0] * 1e-9
     _check_increasing(path, stamps, lines)
+    _check_quaternions(path, data[:, 4:8], lines)
     poses = np.tile(np.eye(4), (len(data), 1, 1))
     poses[:, :3, :3] = quat_to_rot(data[:, [5, 6, 7, 4]])
     poses[:, :3, 3] = data[:, 1:4]
@@ -163,9 +165,14 @@ def read_kitti(path: str | Path, times: str | Path | None = None) -> Trajectory:
     Timestamps come from ``times`` (one a line) where given, else the line index.
     """
     path = Path(path)
-    rows, _ = _parse_rows(path, 12)
+    rows, lines = _parse_rows(path, 12)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+    rot = poses[:, :3, :3]
+    off = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+    bad = np.nonzero((off > 1e-3) | (np.linalg.det(rot) <= 0))[0]
+    if len(bad):
+        raise MgslamError("the 3x3 part is not a rotation matrix", path, lines[bad[0]])
     if times is None:
         stamps = np.arange(len(rows), dtype=np.float64)
     else:
@@ -190,6 +197,7 @@ def read_euroc_cam_txt(path: str | Path) -> Trajectory:
     rows, lines = _parse_rows(path, 8)
     stamps = rows[:, 0] * 1e-9
     _check_increasing(path, stamps, lines)
+    _check_quaternions(path, rows[:, 4:8], lines)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     r_cw = quat_to_rot(rows[:, [5, 6, 7, 4]])
     poses[:, :3, :3] = np.swapaxes(r_cw, 1, 2)
@@ -204,14 +212,11 @@ def read_trajectory(path: str | Path) -> Trajectory:
     EuRoC camera ground truth; otherwise TUM.
     """
     path = Path(path)
-    if not path.is_file():
-        raise MgslamError("no such file" if not path.exists() else "not a file", path)
     first = ""
-    with open(path, errors="replace") as handle:
-        for raw in handle:
-            if raw.strip() and not raw.lstrip().startswith("#"):
-                first = raw.strip()
-                break
+    for raw in _read_lines(path):
+        if raw.strip() and not raw.lstrip().startswith("#"):
+            first = raw.strip()
+            break
     if not first:
         raise MgslamError("no poses in file", path)
     if "," in first:

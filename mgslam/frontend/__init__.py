@@ -1,0 +1,1 @@
+"""Frontend: patch sampling, patch flow and the DPVO-style patch graph."""

@@ -1,0 +1,140 @@
+"""Patch flow: for every patch-to-frame edge a target pixel (reprojection + residual) and confidence.
+
+The classical implementation is pyramidal Lucas-Kanade (OpenCV): each patch is aligned from its
+host frame into the target frame, starting at its current reprojection; the confidence falls with
+the forward-backward disagreement and the photometric error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class FlowResult:
+    """Per edge: ``targets`` (E, 2) pixels and ``confidence`` (E,) in [0, 1]."""
+
+    targets: np.ndarray
+    confidence: np.ndarray
+
+
+class PatchFlow(Protocol):
+    """Predicts flow targets and confidences for edges (host frame, target frame, patch centre)."""
+
+    def predict(
+        self,
+        images: Mapping[int, np.ndarray],
+        hosts: np.ndarray,
+        targets: np.ndarray,
+        centres: np.ndarray,
+        reprojections: np.ndarray,
+    ) -> FlowResult: ...
+
+
+class LKFlow:
+    """Lucas-Kanade patch flow from the host frame to the target frame.
+
+    ``images`` maps frame ids to grey uint8 images. ``levels`` pyramid levels with a ``window``
+    pixel window; ``fb_threshold`` px of forward-backward error and ``photo_threshold`` grey levels
+    of mean patch difference each halve the confidence.
+    """
+
+    def __init__(
+        self,
+        window: int = 21,
+        levels: int = 3,
+        fb_threshold: float = 1.0,
+        photo_threshold: float = 20.0,
+    ):
+        self.window = (window, window)
+        self.levels = levels
+        self.fb_threshold = fb_threshold
+        self.photo_threshold = photo_threshold
+        self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+
+    def _lk(
+        self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray, levels: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p0 = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
+        p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2).copy()
+        out, status, err = cv2.calcOpticalFlowPyrLK(
+            src,
+            dst,
+            p0,
+            p1,
+            winSize=self.window,
+            maxLevel=levels,
+            criteria=self.criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        return out.reshape(-1, 2).astype(np.float64), status.reshape(-1) > 0, err.reshape(-1)
+
+    def track(
+        self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray | None = None
+    ) -> FlowResult:
+        """Align ``points`` of ``src`` into ``dst`` (starting at ``guess``) with a confidence."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(points) == 0:
+            return FlowResult(np.zeros((0, 2)), np.zeros(0))
+        guess = points if guess is None else np.asarray(guess, dtype=np.float64).reshape(-1, 2)
+        h, w = dst.shape[:2]
+        forward, ok_f, photo = self._lk(src, dst, points, guess, self.levels)
+        back, ok_b, _ = self._lk(dst, src, forward, points, self.levels)
+        fb = np.linalg.norm(back - points, axis=1)
+        inside = (
+            (forward[:, 0] >= 0) & (forward[:, 0] <= w - 1)
+            & (forward[:, 1] >= 0) & (forward[:, 1] <= h - 1)
+        )
+        conf = 1.0 / (1.0 + (fb / self.fb_threshold) ** 2)
+        conf *= 1.0 / (1.0 + (photo / self.photo_threshold) ** 2)
+        conf = np.where(ok_f & ok_b & inside & np.isfinite(fb), conf, 0.0)
+        forward = np.where(np.isfinite(forward), forward, guess)
+        return FlowResult(forward, conf)
+
+    def predict(
+        self,
+        images: Mapping[int, np.ndarray],
+        hosts: np.ndarray,
+        targets: np.ndarray,
+        centres: np.ndarray,
+        reprojections: np.ndarray,
+    ) -> FlowResult:
+        hosts = np.asarray(hosts)
+        targets = np.asarray(targets)
+        out = np.zeros((len(hosts), 2))
+        conf = np.zeros(len(hosts))
+        pairs = np.stack([hosts, targets], axis=1) if len(hosts) else np.zeros((0, 2), int)
+        for host, target in np.unique(pairs, axis=0):
+            sel = np.nonzero((hosts == host) & (targets == target))[0]
+            result = self.track(images[int(host)], images[int(target)], centres[sel], reprojections[sel])
+            out[sel] = result.targets
+            conf[sel] = result.confidence
+        return FlowResult(out, conf)
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """RGB uint8 to the grey uint8 image the flow works on."""
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+def make_flow(config: Mapping) -> PatchFlow:
+    """The patch flow named by ``config['kind']`` (the flow section of the config)."""
+    from mgslam.errors import MgslamError
+
+    kind = config["kind"]
+    if kind == "lk":
+        return LKFlow(
+            window=config["lk_window"],
+            levels=config["lk_levels"],
+            fb_threshold=config["fb_threshold"],
+            photo_threshold=config["photo_threshold"],
+        )
+    raise MgslamError(
+        f"flow {kind!r} is not available yet: the learned patch network has its own issue "
+        "(use --flow lk)"
+    )

@@ -1,0 +1,67 @@
+"""DPVO's bipartite patch-frame graph, with its state in a few arrays.
+
+Frames in the graph are the keyframes so far plus the newest frames still under test; patches
+are hosted by a frame at a pixel centre; edges connect a patch to a later frame. Edges are grouped
+per (host, target) frame pair: one pair is one factor batch in the backend.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class EdgeSet:
+    """The edges of one (host, target) frame pair and the flow that measured them."""
+
+    host: int
+    target: int
+    patches: np.ndarray  # (n,) patch ids
+    guesses: np.ndarray  # (n, 2) reprojections the flow started from
+    targets: np.ndarray  # (n, 2) flow targets
+    weights: np.ndarray  # (n,) confidences
+
+    @property
+    def name(self) -> str:
+        return f"e{self.host}-{self.target}"
+
+
+@dataclass
+class PatchGraph:
+    """Frames, patches and edges of the tracker."""
+
+    frames: list[int] = field(default_factory=list)  # graph frame ids, oldest first
+    host: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    centre: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    colour: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.uint8))
+    edges: dict[str, EdgeSet] = field(default_factory=dict)
+    removed: set[int] = field(default_factory=set)
+
+    @property
+    def num_patches(self) -> int:
+        return len(self.host)
+
+    def add_patches(self, frame: int, centres: np.ndarray, colours: np.ndarray) -> np.ndarray:
+        """Append patches hosted by ``frame``; returns their ids."""
+        start = self.num_patches
+        self.host = np.concatenate([self.host, np.full(len(centres), frame, dtype=np.int64)])
+        self.centre = np.concatenate([self.centre, np.asarray(centres, dtype=np.float64)])
+        self.colour = np.concatenate([self.colour, np.asarray(colours, dtype=np.uint8)])
+        return np.arange(start, self.num_patches)
+
+    def patches_of(self, frame: int) -> np.ndarray:
+        return np.nonzero(self.host == frame)[0]
+
+    def edges_touching(self, frame: int) -> list[EdgeSet]:
+        return [e for e in self.edges.values() if frame in (e.host, e.target)]
+
+    def remove_frame(self, frame: int) -> list[EdgeSet]:
+        """Drop ``frame`` from the graph with every edge set touching it; returns those sets."""
+        dropped = self.edges_touching(frame)
+        for edge_set in dropped:
+            del self.edges[edge_set.name]
+        self.frames.remove(frame)
+        self.removed.add(frame)
+        return dropped

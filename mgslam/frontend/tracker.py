@@ -1,0 +1,451 @@
+"""Monocular patch tracking: initialization, per-frame edges, keyframe management.
+
+Per frame: predict the pose (damped linear motion), align the live patches coarsely from the
+previous frame, refine the pose with PnP, measure every patch-to-frame edge with the patch flow,
+and hand the weighted reprojection factors to the backend as one batch per (host, target) pair.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import cv2
+import gtsam
+import numpy as np
+
+from factors.batches import BatchKind
+from factors.gauge import make_distance_factor
+from factors.reprojection import make_pair_factor
+from mgslam.backend.solvers import D, GraphBackend, X
+from mgslam.camera import Intrinsics
+from mgslam.data.frame import Frame
+from mgslam.eval.trajectory import Trajectory
+from mgslam.frontend.flow import LKFlow, PatchFlow, to_grey
+from mgslam.frontend.patch_graph import EdgeSet, PatchGraph
+from mgslam.frontend.projection import reproject
+from mgslam.frontend.sampler import PatchSampler
+from mgslam.geometry import invert_pose
+
+MIN_CONFIDENCE = 0.05
+MIN_EDGES = 3
+
+
+@dataclass
+class FrameRecord:
+    """How an input frame's pose is obtained: from the graph, or relative to a keyframe."""
+
+    timestamp: float
+    frame: int
+    reference: int | None = None
+    relative: np.ndarray | None = None
+
+
+@dataclass
+class TrackerStats:
+    timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    lost: list[int] = field(default_factory=list)
+    initialized_at: int | None = None
+
+
+class Tracker:
+    """DPVO-style visual odometry whose bundle adjustment is the GTSAM backend."""
+
+    def __init__(
+        self,
+        config: Mapping,
+        intrinsics: Intrinsics,
+        backend: GraphBackend,
+        flow: PatchFlow,
+        sampler: PatchSampler,
+        huber: float = 1.5,
+        depth_prior_rel: float = 1.0,
+        pose_prior_sigma: float = 1e-4,
+        scale_prior_sigma: float = 1e-3,
+    ):
+        self.cfg = config
+        self.intrinsics = intrinsics
+        self.calib = intrinsics.vector
+        self.backend = backend
+        self.flow = flow
+        self.coarse = LKFlow(window=21, levels=3)
+        self.sampler = sampler
+        self.huber = huber
+        self.depth_prior_rel = depth_prior_rel
+        self.pose_prior_sigma = pose_prior_sigma
+        self.scale_prior_sigma = scale_prior_sigma
+        self.graph = PatchGraph()
+        self.records: list[FrameRecord] = []
+        self.images: dict[int, np.ndarray] = {}
+        self.stats = TrackerStats()
+        self._init_buffer: list[tuple[Frame, np.ndarray]] = []
+        self._init_tracks: list[np.ndarray] = []
+        self._init_conf: np.ndarray | None = None
+        self._last_flow: dict[int, np.ndarray] = {}  # patch id -> position in the newest frame
+        self.initialized = False
+
+    # public -----------------------------------------------------------------------------------
+    def process(self, frame: Frame) -> None:
+        """Track one frame."""
+        grey = to_grey(frame.image)
+        if not self.initialized:
+            self._initialize_step(frame, grey)
+            return
+        self._track(frame, grey)
+
+    def trajectory(self) -> Trajectory:
+        """Every processed frame's pose (keyframes from the backend, others relative to them)."""
+        stamps, poses = [], []
+        for record in self.records:
+            if record.reference is None:
+                pose = self.backend.pose(record.frame)
+            else:
+                pose = self.backend.pose(record.reference) @ record.relative
+            stamps.append(record.timestamp)
+            poses.append(pose)
+        return Trajectory(np.asarray(stamps), np.asarray(poses).reshape(-1, 4, 4))
+
+    def keyframe_trajectory(self) -> Trajectory:
+        keep = [r for r in self.records if r.reference is None]
+        poses = self.backend.poses([r.frame for r in keep])
+        return Trajectory(np.asarray([r.timestamp for r in keep]), poses)
+
+    @property
+    def keyframes(self) -> list[int]:
+        return list(self.graph.frames)
+
+    # initialization ---------------------------------------------------------------------------
+    def _initialize_step(self, frame: Frame, grey: np.ndarray) -> None:
+        cfg = self.cfg
+        self.records.append(FrameRecord(frame.timestamp, frame.index))
+        if not self._init_buffer:
+            points = self.sampler.sample(frame.image, 4 * cfg["patches_per_frame"])
+            self._init_buffer = [(frame, grey)]
+            self._init_tracks = [points]
+            self._init_conf = np.ones(len(points))
+            return
+        prev_grey = self._init_buffer[-1][1]
+        tracked = self.coarse.track(prev_grey, grey, self._init_tracks[-1], self._init_tracks[-1])
+        self._init_buffer.append((frame, grey))
+        self._init_tracks.append(tracked.targets)
+        self._init_conf = np.minimum(self._init_conf, tracked.confidence)
+        good = self._init_conf > 0.2
+        if good.sum() < 30:
+            self._restart_initialization(frame, grey)
+            return
+        parallax = np.median(np.linalg.norm(tracked.targets[good] - self._init_tracks[0][good], axis=1))
+        if parallax < cfg["init_min_parallax"]:
+            if len(self._init_buffer) > 4 * cfg["init_frames"]:
+                self._restart_initialization(frame, grey)  # still camera: slide the buffer
+            return
+        if not self._two_view_init(good):
+            self._restart_initialization(frame, grey)
+
+    def _restart_initialization(self, frame: Frame, grey: np.ndarray) -> None:
+        """Start over from ``frame``; the buffered frames before it get no pose."""
+        lost = {f.index for f, _ in self._init_buffer if f.index != frame.index}
+        self.stats.lost.extend(sorted(lost))
+        self.records = [r for r in self.records if r.frame not in lost and r.frame != frame.index]
+        self._init_buffer = []
+        self._initialize_step(frame, grey)
+
+    def _two_view_init(self, good: np.ndarray) -> bool:
+        """Relative pose and patch depths of the first and last buffered frames."""
+        cfg = self.cfg
+        p0 = self._init_tracks[0][good]
+        p1 = self._init_tracks[-1][good]
+        K = self.intrinsics.K
+        E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+        if E is None or E.shape != (3, 3):
+            return False
+        inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
+        if inliers < 30:
+            return False
+        t = t.reshape(3) / np.linalg.norm(t)
+        t_10 = np.eye(4)  # camera 0 to camera 1
+        t_10[:3, :3] = R
+        t_10[:3, 3] = t
+        P0 = K @ np.eye(3, 4)
+        P1 = K @ t_10[:3]
+        hom = cv2.triangulatePoints(P0, P1, p0.T, p1.T)
+        pts = (hom[:3] / hom[3]).T
+        depth0 = pts[:, 2]
+        depth1 = (pts @ R.T + t)[:, 2]
+        ok = (mask.reshape(-1) > 0) & (depth0 > 0) & (depth1 > 0)
+        err = np.linalg.norm(
+            cv2.projectPoints(pts, cv2.Rodrigues(R)[0], t, K, None)[0].reshape(-1, 2) - p1, axis=1
+        )
+        ok &= err < 2.0
+        if ok.sum() < 30:
+            return False
+        first_frame, _ = self._init_buffer[0]
+        last_frame, last_grey = self._init_buffer[-1]
+        i0, i1 = first_frame.index, last_frame.index
+        pose1 = invert_pose(t_10)
+        # intermediate frames: PnP on the triangulated points, kept relative to frame 0
+        idx = np.nonzero(good)[0][ok]
+        for (frame, _), track in zip(self._init_buffer[1:-1], self._init_tracks[1:-1], strict=True):
+            rel = self._pnp(pts[ok], track[idx], None)
+            record = next(r for r in self.records if r.frame == frame.index)
+            record.reference = i0
+            record.relative = rel if rel is not None else np.eye(4)
+        # patches of frame 0: the best-conditioned inliers, with triangulated depths
+        count = self.cfg["patches_per_frame"]
+        order = np.argsort(-self._init_conf[idx], kind="stable")[:count]
+        sel = idx[order]
+        centres0 = self._init_tracks[0][sel]
+        inv0 = 1.0 / depth0[ok][order]
+        first_grey = self._init_buffer[0][1]
+        self.images[i0] = first_grey
+        self.images[i1] = last_grey
+        self.graph.frames = [i0, i1]
+        ids0 = self.graph.add_patches(i0, centres0, self._colours(first_frame.image, centres0))
+        self.backend.add_pose(i0, np.eye(4))
+        self.backend.add_pose(i1, pose1)
+        self.backend.add_depths(ids0, inv0)
+        self._add_depth_priors(i0, ids0, inv0)
+        prior = gtsam.PriorFactorPose3(
+            X(i0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, self.pose_prior_sigma)
+        )
+        scale = make_distance_factor(X(i0), X(i1), 1.0, self.scale_prior_sigma)
+        self.backend.set_batch("gauge", BatchKind.PRIOR, [prior, scale])
+        guesses = self._init_tracks[-1][sel]
+        self._measure_edges(i0, i1, ids0, guesses)
+        self._add_frame_patches(last_frame, i1)
+        self.backend.update(extra_iterations=2)
+        self.initialized = True
+        self.stats.initialized_at = i1
+        self._init_buffer = []
+        self._init_tracks = []
+        return True
+
+    def _pnp(self, points: np.ndarray, pixels: np.ndarray, guess: np.ndarray | None) -> np.ndarray | None:
+        """Camera-to-world pose of a frame observing world ``points`` at ``pixels``."""
+        if len(points) < 6:
+            return None
+        K = self.intrinsics.K
+        if guess is not None:
+            t_cw = invert_pose(guess)
+            rvec = cv2.Rodrigues(t_cw[:3, :3])[0]
+            tvec = t_cw[:3, 3].reshape(3, 1).copy()
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                points, pixels, K, None, rvec, tvec, useExtrinsicGuess=True,
+                iterationsCount=50, reprojectionError=3.0, flags=cv2.SOLVEPNP_ITERATIVE,
+            )
+        else:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                points, pixels, K, None, iterationsCount=100, reprojectionError=3.0
+            )
+        if not ok or inl is None or len(inl) < 6:
+            return None
+        t_cw = np.eye(4)
+        t_cw[:3, :3] = cv2.Rodrigues(rvec)[0]
+        t_cw[:3, 3] = tvec.reshape(3)
+        return invert_pose(t_cw)
+
+    # tracking ---------------------------------------------------------------------------------
+    def _track(self, frame: Frame, grey: np.ndarray) -> None:
+        cfg = self.cfg
+        timings = self.stats.timings
+        n = frame.index
+        frames = self.graph.frames
+        t0 = time.perf_counter()
+        prev = frames[-1]
+        pose_prev = self.backend.pose(prev)
+        if len(frames) >= 2:
+            delta = gtsam.Pose3(invert_pose(self.backend.pose(frames[-2])) @ pose_prev)
+            step = gtsam.Pose3.Expmap(cfg["motion_damping"] * gtsam.Pose3.Logmap(delta))
+            predicted = pose_prev @ step.matrix()
+        else:
+            predicted = pose_prev
+        hosts = frames[-cfg["patch_lifetime"]:]
+        live = np.concatenate([self.graph.patches_of(h) for h in hosts])
+        depth = self.backend.depths(live)
+        # positions of live patches in the previous frame: measured flow where known
+        pos_prev = self._reproject(live, depth, pose_prev)[0]
+        for row, k in enumerate(live):
+            if k in self._last_flow:
+                pos_prev[row] = self._last_flow[k]
+        guess, front = self._reproject(live, depth, predicted)
+        coarse = self.coarse.track(self.images[prev], grey, pos_prev, guess)
+        timings["flow"] += time.perf_counter() - t0
+        # PnP on the coarse tracks refines the predicted pose
+        t1 = time.perf_counter()
+        good = (coarse.confidence > 0.3) & front
+        points = self._world_points(live[good], depth[good])
+        pose = self._pnp(points, coarse.targets[good], predicted)
+        if pose is None or not np.all(np.isfinite(pose)):
+            self.stats.lost.append(n)
+            pose = predicted
+        timings["pose"] += time.perf_counter() - t1
+        self.images[n] = grey
+        self.records.append(FrameRecord(frame.timestamp, n))
+        self.graph.frames.append(n)
+        self.backend.add_pose(n, pose)
+        start_guess = {int(k): coarse.targets[r] for r, k in enumerate(live) if coarse.confidence[r] > 0}
+        t2 = time.perf_counter()
+        self._last_flow = {}
+        for h in hosts:
+            ids = self.graph.patches_of(h)
+            if len(ids) == 0:
+                continue
+            reproj, valid = self._reproject(ids, self.backend.depths(ids), pose)
+            g = np.array([start_guess.get(int(k), reproj[r]) for r, k in enumerate(ids)])
+            inside = valid & self._inside(g)
+            if inside.sum() >= MIN_EDGES:
+                self._measure_edges(h, n, ids[inside], g[inside])
+        timings["flow"] += time.perf_counter() - t2
+        self._add_frame_patches(frame, n)
+        t3 = time.perf_counter()
+        self.backend.update(extra_iterations=1)
+        timings["backend"] += time.perf_counter() - t3
+        for _ in range(cfg["iterations"] - 1):
+            if self._repredict(n):
+                t3 = time.perf_counter()
+                self.backend.update(extra_iterations=0)
+                timings["backend"] += time.perf_counter() - t3
+        self._manage_keyframes()
+        self._freeze_old_batches()
+
+    def _add_frame_patches(self, frame: Frame, n: int) -> None:
+        """Sample the patches of frame ``n``; inverse depth starts at the recent median."""
+        t = time.perf_counter()
+        centres = self.sampler.sample(frame.image, self.cfg["patches_per_frame"])
+        ids = self.graph.add_patches(n, centres, self._colours(frame.image, centres))
+        recent = np.concatenate([self.graph.patches_of(h) for h in self.graph.frames[-4:-1]] or [[]])
+        recent = recent.astype(np.int64)
+        inv = np.median(self.backend.depths(recent)) if len(recent) else 1.0
+        inv = float(inv) if np.isfinite(inv) and inv > 0 else 1.0
+        values = np.full(len(ids), inv)
+        self.backend.add_depths(ids, values)
+        self._add_depth_priors(n, ids, values)
+        self.stats.timings["factors"] += time.perf_counter() - t
+
+    def _add_depth_priors(self, frame: int, ids: np.ndarray, values: np.ndarray) -> None:
+        factors = [
+            gtsam.PriorFactorVector(
+                D(k), np.array([v]), gtsam.noiseModel.Isotropic.Sigma(1, self.depth_prior_rel * v)
+            )
+            for k, v in zip(ids, values, strict=True)
+        ]
+        self.backend.set_batch(f"p{frame}", BatchKind.PRIOR, factors, {"frame": frame})
+
+    def _measure_edges(self, host: int, target: int, ids: np.ndarray, guesses: np.ndarray) -> None:
+        """Run the patch flow on the edges ``ids`` -> ``target`` and (re)place their batch."""
+        result = self.flow.predict(
+            self.images,
+            np.full(len(ids), host),
+            np.full(len(ids), target),
+            self.graph.centre[ids],
+            guesses,
+        )
+        keep = result.confidence > MIN_CONFIDENCE
+        for k, p in zip(ids[keep], result.targets[keep], strict=True):
+            self._last_flow[int(k)] = p
+        name = f"e{host}-{target}"
+        if keep.sum() < MIN_EDGES:
+            if name in self.backend.registry:
+                self.backend.remove(name)
+                self.graph.edges.pop(name, None)
+            return
+        edge_set = EdgeSet(host, target, ids[keep], guesses[keep], result.targets[keep],
+                           result.confidence[keep])
+        t = time.perf_counter()
+        factor = make_pair_factor(
+            X(host), X(target), [D(k) for k in edge_set.patches], self.calib,
+            self.graph.centre[edge_set.patches], edge_set.targets, edge_set.weights, self.huber,
+        )
+        self.graph.edges[name] = edge_set
+        self.backend.set_batch(name, BatchKind.WINDOW, [factor], {"host": host, "target": target})
+        self.stats.timings["factors"] += time.perf_counter() - t
+
+    def _repredict(self, n: int, threshold: float = 1.5) -> bool:
+        """Re-measure the newest frame's edge sets whose reprojection moved; True if any did."""
+        changed = False
+        pose = self.backend.pose(n)
+        for edge_set in [e for e in self.graph.edges.values() if e.target == n]:
+            ids = edge_set.patches
+            reproj, valid = self._reproject(ids, self.backend.depths(ids), pose)
+            moved = np.linalg.norm(reproj - edge_set.guesses, axis=1)
+            if np.max(moved) > threshold:
+                guesses = np.where((valid & self._inside(reproj))[:, None], reproj, edge_set.guesses)
+                t = time.perf_counter()
+                self._measure_edges(edge_set.host, n, ids, guesses)
+                self.stats.timings["flow"] += time.perf_counter() - t
+                changed = True
+        return changed
+
+    def _manage_keyframes(self) -> None:
+        """DPVO's rule: drop the frame whose neighbours moved less than the threshold."""
+        frames = self.graph.frames
+        if len(frames) < 6:
+            return
+        i, k, j = frames[-5], frames[-4], frames[-3]
+        if k == self.stats.initialized_at:
+            return
+        motion = 0.5 * (self._motion(i, j) + self._motion(j, i))
+        if motion >= self.cfg["keyframe_threshold"]:
+            return
+        relative = invert_pose(self.backend.pose(i)) @ self.backend.pose(k)
+        for edge_set in self.graph.remove_frame(k):
+            self.backend.remove(edge_set.name)
+        self.images.pop(k, None)
+        anchor = gtsam.PriorFactorPose3(
+            X(k), gtsam.Pose3(self.backend.pose(k)), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+        )
+        self.backend.set_batch(f"anchor{k}", BatchKind.PRIOR, [anchor])
+        record = next(r for r in self.records if r.frame == k)
+        record.reference = i
+        record.relative = relative
+
+    def _motion(self, a: int, b: int) -> float:
+        """Mean pixel motion of frame ``a``'s patches reprojected into frame ``b``."""
+        ids = self.graph.patches_of(a)
+        if len(ids) == 0:
+            return np.inf
+        reproj, valid = self._reproject(ids, self.backend.depths(ids), self.backend.pose(b))
+        if not valid.any():
+            return np.inf
+        return float(np.mean(np.linalg.norm(reproj[valid] - self.graph.centre[ids][valid], axis=1)))
+
+    def _freeze_old_batches(self) -> None:
+        window = set(self.graph.frames[-self.cfg["optimization_window"]:])
+        for edge_set in self.graph.edges.values():
+            if edge_set.target not in window:
+                registry = self.backend.registry
+                if edge_set.name in registry and registry[edge_set.name].kind == BatchKind.WINDOW:
+                    self.backend.freeze(edge_set.name)
+        keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1:])
+        for frame in [f for f in self.images if f not in keep]:
+            del self.images[frame]
+
+    # helpers ----------------------------------------------------------------------------------
+    def _reproject(self, ids: np.ndarray, depth: np.ndarray, target_pose: np.ndarray):
+        hosts = self.graph.host[ids]
+        host_poses = np.stack([self.backend.pose(h) for h in hosts]) if len(ids) else np.zeros((0, 4, 4))
+        targets = np.broadcast_to(target_pose, host_poses.shape)
+        return reproject(host_poses, targets, self.graph.centre[ids], depth, self.calib)
+
+    def _world_points(self, ids: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        fx, fy, cx, cy = self.calib
+        c = self.graph.centre[ids]
+        rays = np.stack([(c[:, 0] - cx) / fx, (c[:, 1] - cy) / fy, np.ones(len(c))], axis=1)
+        cam = rays / np.maximum(depth, 1e-6)[:, None]
+        poses = np.stack([self.backend.pose(h) for h in self.graph.host[ids]]) if len(ids) else np.zeros((0, 4, 4))
+        return np.einsum("nij,nj->ni", poses[:, :3, :3], cam) + poses[:, :3, 3]
+
+    def _inside(self, pixels: np.ndarray, margin: float = 4.0) -> np.ndarray:
+        w, h = self.intrinsics.width, self.intrinsics.height
+        return (
+            (pixels[:, 0] >= margin) & (pixels[:, 0] <= w - 1 - margin)
+            & (pixels[:, 1] >= margin) & (pixels[:, 1] <= h - 1 - margin)
+        )
+
+    @staticmethod
+    def _colours(image: np.ndarray, centres: np.ndarray) -> np.ndarray:
+        xy = np.round(centres).astype(int)
+        xy[:, 0] = np.clip(xy[:, 0], 0, image.shape[1] - 1)
+        xy[:, 1] = np.clip(xy[:, 1], 0, image.shape[0] - 1)
+        return image[xy[:, 1], xy[:, 0]] if image.ndim == 3 else np.repeat(image[xy[:, 1], xy[:, 0], None], 3, 1)

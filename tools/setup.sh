@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Set up mgslam on a fresh machine: Debian's libusb-1.0-0 (open3d needs it) where missing, and a
+# virtual environment at .venv with the package and its test extras. Idempotent and quick when done.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+    echo "setup: installing libusb-1.0-0 (needed by open3d)" >&2
+    SUDO=""
+    [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get install -y libusb-1.0-0 >/dev/null 2>&1 \
+        || { $SUDO apt-get update >/dev/null && $SUDO apt-get install -y libusb-1.0-0 >/dev/null; }
+fi
+
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+
+stamp=.venv/.mgslam-installed
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+    echo "setup: installing mgslam and its dependencies into .venv (first time: several minutes)" >&2
+    .venv/bin/python -m pip install -q --upgrade pip
+    # torch first, pinned: these builds lie on this machine's disk (a CUDA build that runs on the CPU)
+    .venv/bin/python -m pip install -q torch==2.14.1 torchvision==0.29.1
+    .venv/bin/python -m pip install -q -e ".[test]"
+    echo "$want" > "$stamp"
+fi
