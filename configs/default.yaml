@@ -24,8 +24,8 @@ frontend:
 flow:
   kind: lk                  # lk | learned | dpvo
   weights: ""               # checkpoint for learned/dpvo
-  lk_window: 21             # Lucas-Kanade window (px)
-  lk_levels: 3              # pyramid levels
+  lk_window: 15             # Lucas-Kanade window (px) of the host-to-target refinement
+  lk_levels: 1              # pyramid levels of the refinement (coarse alignment uses 3)
   fb_threshold: 1.0         # px forward-backward error at which confidence halves
   photo_threshold: 20.0     # grey levels of patch error at which confidence halves
 

@@ -8,7 +8,9 @@ import gtsam
 import numpy as np
 
 
-def make_distance_factor(key_a: int, key_b: int, distance: float, sigma: float) -> gtsam.CustomFactor:
+def make_distance_factor(
+    key_a: int, key_b: int, distance: float, sigma: float
+) -> gtsam.CustomFactor:
     """Constrain the distance between the camera centres of two Pose3 variables.
 
     The error is ``|t_b - t_a| - distance``; Jacobians use gtsam's right perturbation, under which
@@ -16,7 +18,9 @@ def make_distance_factor(key_a: int, key_b: int, distance: float, sigma: float) 
     """
     noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
 
-    def error_fn(factor: gtsam.CustomFactor, values: gtsam.Values, H: list[Any] | None) -> np.ndarray:
+    def error_fn(
+        factor: gtsam.CustomFactor, values: gtsam.Values, H: list[Any] | None
+    ) -> np.ndarray:
         pose_a = values.atPose3(factor.keys()[0])
         pose_b = values.atPose3(factor.keys()[1])
         delta = pose_b.translation() - pose_a.translation()

@@ -232,7 +232,9 @@ def make_pair_factor(
     depth_idx = ((m * 2 * n + 2 * m)[:, None] + np.arange(2)).ravel()
 
     def error_fn(
-        this: gtsam.CustomFactor, values: gtsam.Values, H: gtsam.JacobianVector | None  # noqa: N803
+        this: gtsam.CustomFactor,
+        values: gtsam.Values,
+        H: gtsam.JacobianVector | None,  # noqa: N803
     ) -> np.ndarray:
         at_vector = values.atVector
         d = np.fromiter((at_vector(k)[0] for k in dkeys), dtype=np.float64, count=n)

@@ -40,7 +40,9 @@ def _load_yaml(path: Path) -> dict[str, Any]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = None if mark is None else mark.line + 1
-        raise MgslamError(f"config does not parse: {getattr(exc, 'problem', exc)}", path, line) from None
+        raise MgslamError(
+            f"config does not parse: {getattr(exc, 'problem', exc)}", path, line
+        ) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise MgslamError(f"cannot read config: {exc}", path) from None
     if data is None:

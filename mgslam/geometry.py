@@ -67,8 +67,9 @@ def invert_pose(t: np.ndarray) -> np.ndarray:
     return out
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
     """Camera-to-world pose (x right, y down, z forward) at ``eye`` looking at ``target``."""
+    up = np.array([0.0, 0.0, 1.0]) if up is None else up
     z = np.asarray(target, float) - np.asarray(eye, float)
     z /= np.linalg.norm(z)
     x = np.cross(z, up)

@@ -96,7 +96,10 @@ def run_slam(
             processed += 1
             bar.update(1)
             if processed % 10 == 0:
-                bar.set_postfix(kf=len(tracker.keyframes), fps=f"{processed / (time.perf_counter() - started):.1f}")
+                bar.set_postfix(
+                    kf=len(tracker.keyframes),
+                    fps=f"{processed / (time.perf_counter() - started):.1f}",
+                )
     except KeyboardInterrupt:
         interrupted = True
     finally:

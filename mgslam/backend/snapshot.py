@@ -32,7 +32,9 @@ def snapshot_arrays(tracker: Tracker) -> dict[str, np.ndarray]:
     graph, backend = tracker.graph, tracker.backend
     alive = np.isin(graph.host, np.asarray(graph.frames))
     patches = np.nonzero(alive)[0]
-    rows: dict[str, list[Any]] = {k: [] for k in ("host", "target", "patch", "flow", "weight", "kind")}
+    rows: dict[str, list[Any]] = {
+        k: [] for k in ("host", "target", "patch", "flow", "weight", "kind")
+    }
     for edge_set in graph.edges.values():
         registry = backend.registry
         kind = EDGE_KINDS.get(registry[edge_set.name].kind, 1) if edge_set.name in registry else 1

@@ -84,7 +84,11 @@ class GraphBackend:
 
     # batches ----------------------------------------------------------------------------------
     def set_batch(
-        self, name: str, kind: BatchKind, factors: list[gtsam.NonlinearFactor], meta: Mapping | None = None
+        self,
+        name: str,
+        kind: BatchKind,
+        factors: list[gtsam.NonlinearFactor],
+        meta: Mapping | None = None,
     ) -> None:
         """Add the batch ``name`` or replace its factors."""
         if name in self.registry:
@@ -109,7 +113,7 @@ class GraphBackend:
 
 
 class ISAM2Backend(GraphBackend):
-    """Incremental smoothing: only the variables that new or replaced factors touch are relinearized."""
+    """Incremental smoothing: only variables that new or replaced factors touch are relinearized."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -141,7 +145,7 @@ class ISAM2Backend(GraphBackend):
 
 
 class BatchBackend(GraphBackend):
-    """The whole graph re-solved by Levenberg-Marquardt from the current estimate at every update."""
+    """The whole graph re-solved by Levenberg-Marquardt from the current estimate each update."""
 
     max_iterations: int = 20
 

@@ -16,7 +16,8 @@ SUBCOMMANDS = ("run", "synth", "eval")
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mgslam",
-        description="Monocular Gaussian SLAM: track a camera from RGB video, close loops with CLIP, "
+        description="Monocular Gaussian SLAM: track a camera from RGB video, close loops "
+        "with CLIP, "
         "map with 3D Gaussians.",
     )
     parser.add_argument("--version", action="version", version=f"mgslam {__version__}")

@@ -20,24 +20,53 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Track a monocular RGB sequence. Without PATH, the built-in synthetic loop "
         "sequence is rendered once (cached) and tracked.",
     )
-    p.add_argument("path", nargs="?", metavar="PATH",
-                   help="dataset folder or video file (TUM, EuRoC, Replica, ScanNet, images, video)")
-    p.add_argument("--backend", choices=("isam2", "batch"), default=None,
-                   help="isam2: incremental (default); batch: Levenberg-Marquardt from scratch")
-    p.add_argument("--flow", choices=("lk", "learned", "dpvo"), default=None,
-                   help="patch flow: lk (pyramidal Lucas-Kanade, default)")
-    p.add_argument("--config", action="append", default=[], metavar="FILE",
-                   help="YAML config layered over configs/default.yaml and the dataset preset "
-                   "(repeatable)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="override one config key, e.g. --set frontend.patches_per_frame=64")
-    p.add_argument("--dataset", metavar="KIND", default=None,
-                   help="dataset kind instead of detecting it: tum, euroc, replica, scannet, "
-                   "images, video")
-    p.add_argument("--calib", metavar="FILE", help="intrinsics file: one line 'fx fy cx cy [k1 k2 p1 p2]'")
+    p.add_argument(
+        "path",
+        nargs="?",
+        metavar="PATH",
+        help="dataset folder or video file (TUM, EuRoC, Replica, ScanNet, images, video)",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("isam2", "batch"),
+        default=None,
+        help="isam2: incremental (default); batch: Levenberg-Marquardt from scratch",
+    )
+    p.add_argument(
+        "--flow",
+        choices=("lk", "learned", "dpvo"),
+        default=None,
+        help="patch flow: lk (pyramidal Lucas-Kanade, default)",
+    )
+    p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="YAML config layered over configs/default.yaml and the dataset preset (repeatable)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="override one config key, e.g. --set frontend.patches_per_frame=64",
+    )
+    p.add_argument(
+        "--dataset",
+        metavar="KIND",
+        default=None,
+        help="dataset kind instead of detecting it: tum, euroc, replica, scannet, images, video",
+    )
+    p.add_argument(
+        "--calib", metavar="FILE", help="intrinsics file: one line 'fx fy cx cy [k1 k2 p1 p2]'"
+    )
     p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, EuRoC or KITTI)")
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<sequence>-<time>)")
-    p.add_argument("--overwrite", action="store_true", help="allow writing into a folder that holds a run")
+    p.add_argument(
+        "--overwrite", action="store_true", help="allow writing into a folder that holds a run"
+    )
     p.add_argument("--no-loop", action="store_true", help="disable loop closure")
     p.add_argument("--no-map", action="store_true", help="disable Gaussian mapping")
     p.add_argument("--max-frames", type=int, metavar="N", help="track at most N frames")
@@ -82,8 +111,11 @@ def main(args: argparse.Namespace) -> int:
         "flow": {"kind": args.flow} if args.flow else {},
         "loop": {"enabled": False} if args.no_loop else {},
         "mapping": {"enabled": False} if args.no_map else {},
-        "data": {k: v for k, v in (("max_frames", args.max_frames), ("stride", args.stride))
-                 if v is not None},
+        "data": {
+            k: v
+            for k, v in (("max_frames", args.max_frames), ("stride", args.stride))
+            if v is not None
+        },
         "run": {"seed": args.seed} if args.seed is not None else {},
     }
     for value in (args.max_frames, args.stride):
@@ -92,19 +124,26 @@ def main(args: argparse.Namespace) -> int:
     overrides.append({k: v for k, v in cli.items() if v})
     config = load_config(preset, args.config, [*args.overrides, *overrides])
     data = config["data"]
-    reader = open_sequence(path, kind=kind, width=data["width"], height=data["height"],
-                           calib=args.calib, gt=args.gt)
+    reader = open_sequence(
+        path, kind=kind, width=data["width"], height=data["height"], calib=args.calib, gt=args.gt
+    )
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = prepare_out_dir(Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}",
-                          args.overwrite)
+    out = prepare_out_dir(
+        Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}", args.overwrite
+    )
     for section, issue in (("loop", 4), ("mapping", 5)):
         if config[section]["enabled"]:
-            print(f"note: {section} is not built yet (issue {issue}); running without it "
-                  f"(--no-{'map' if section == 'mapping' else 'loop'} silences this)", file=sys.stderr)
+            print(
+                f"note: {section} is not built yet (issue {issue}); running without it "
+                f"(--no-{'map' if section == 'mapping' else 'loop'} silences this)",
+                file=sys.stderr,
+            )
     result = run_slam(reader, config, out, progress=not args.quiet)
     s = result.summary
-    print(f"{s['frames']} frames, {s['keyframes']} keyframes, {s['fps']:.1f} frames/s, "
-          f"median backend update {s['backend_update_ms']['median']:.1f} ms")
+    print(
+        f"{s['frames']} frames, {s['keyframes']} keyframes, {s['fps']:.1f} frames/s, "
+        f"median backend update {s['backend_update_ms']['median']:.1f} ms"
+    )
     if s.get("ate"):
         print(f"ATE RMSE (Sim(3)): {s['ate']['ate.rmse']:.4f} m over {s['ate']['matched']} poses")
     print(f"wrote {out}")

@@ -29,8 +29,10 @@ ROOM_MAX = np.array([4.0, 3.0, 3.0])
 WALL_ZONE = 0.55  # metres: furniture along a wall never reaches further into the room
 CORNER_FREE = 0.6  # metres of every wall kept free of furniture at both ends
 
-_LATTICE = 64  # value-noise lattice cells per axis (periodic)
-_PAD = _LATTICE + 1
+_LATTICE = 256  # value-noise lattice cells per side (periodic)
+_TEXELS = 8  # noise image texels per lattice cell
+_NOISE_SIZE = _LATTICE * _TEXELS
+_ROW = 1024  # cv2.remap maps are laid out in rows of this many points
 _LIGHTS = np.array([[0.35, 0.25, 0.90], [-0.60, -0.45, 0.35], [0.30, -0.80, -0.30]])
 _LIGHTS /= np.linalg.norm(_LIGHTS, axis=1, keepdims=True)
 _LIGHT_GAIN = np.array([0.45, 0.30, 0.15], dtype=np.float32)
@@ -109,7 +111,8 @@ class SyntheticScene:
     materials: Materials
     obstacles: np.ndarray  # (K, 2, 3) axis-aligned bounds (min, max) cameras must keep clear of
     obstacle_names: list[str]
-    lattice: np.ndarray  # flat (65^3,) periodic value-noise lattice, padded by one cell
+    lattice: np.ndarray  # (256, 256) random values in [0, 1): one per lattice cell
+    noise: np.ndarray  # (2048, 2048) periodic smooth noise over that lattice, 8 texels a cell
     params: dict[str, np.ndarray] = field(default_factory=dict)  # materials.columns()
 
     def __post_init__(self) -> None:
@@ -274,7 +277,7 @@ class _Builder:
         face = _face_normals(corners, t)
         self._add(corners, t, np.repeat(face[:, None, :], 3, axis=1), mat)
 
-    def build(self, seed: int, lattice: np.ndarray) -> SyntheticScene:
+    def build(self, seed: int, lattice: np.ndarray, noise: np.ndarray) -> SyntheticScene:
         vertices = np.concatenate(self.vertices)
         triangles = np.concatenate(self.triangles)
         normals = np.concatenate(self.normals)
@@ -296,6 +299,7 @@ class _Builder:
             obstacles=np.asarray(self.obstacles).reshape(-1, 2, 3),
             obstacle_names=list(self.obstacle_names),
             lattice=lattice,
+            noise=noise,
         )
 
 
@@ -601,10 +605,35 @@ def _ceiling_panels(b: _Builder) -> None:
         b.box((x - 0.6, y - 0.3, ROOM_MAX[2] - 0.03), (x + 0.6, y + 0.3, ROOM_MAX[2]), mat)
 
 
+def _noise_image(lattice: np.ndarray) -> np.ndarray:
+    """Periodic cubic B-spline noise through ``lattice``, sampled 8 times per cell.
+
+    Normalised to mean 0.5 and standard deviation 0.17, clipped to [0, 1]; looked up with
+    bilinear interpolation it is a smooth, band-limited 2-D noise of one cell per unit.
+    """
+    n = len(lattice)
+    t = (np.arange(_TEXELS) / _TEXELS)[:, None]
+    basis = (
+        np.concatenate(
+            [(1 - t) ** 3, 3 * t**3 - 6 * t**2 + 4, -3 * t**3 + 3 * t**2 + 3 * t + 1, t**3], axis=1
+        )
+        / 6.0
+    )  # weights of cells i-1 .. i+2 for texel offset t within cell i
+    spread = np.zeros((n * _TEXELS, n))
+    rows = np.arange(n * _TEXELS)
+    cells = rows // _TEXELS
+    for k in range(4):
+        spread[rows, (cells + k - 1) % n] += basis[rows % _TEXELS, k]
+    image = spread @ lattice.astype(np.float64) @ spread.T
+    image = (image - image.mean()) * (0.17 / image.std()) + 0.5
+    return np.clip(image, 0.0, 1.0).astype(np.float32)
+
+
 def build_scene(seed: int = 0) -> SyntheticScene:
     """The room for ``seed``: layout, materials and the noise lattice are all fixed by it."""
     rng = np.random.default_rng(seed)
-    lattice = np.pad(rng.random((_LATTICE,) * 3, dtype=np.float32), ((0, 1),) * 3, mode="wrap")
+    lattice = rng.random((_LATTICE, _LATTICE), dtype=np.float32)
+    noise = _noise_image(lattice)
     b = _Builder(rng)
     _room_shell(b)
     books = [
@@ -618,7 +647,7 @@ def build_scene(seed: int = 0) -> SyntheticScene:
         _posters(b, wall, spans)
     _island(b)
     _ceiling_panels(b)
-    return b.build(seed, lattice.ravel())
+    return b.build(seed, lattice, noise)
 
 
 # ----------------------------------------------------------------------------- rendering
@@ -739,33 +768,28 @@ def _shade(
     return np.clip(colour, 0.0, 1.0, out=colour)
 
 
-def _noise(lattice: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Periodic value noise in [0, 1] with smoothstep interpolation, one cell per unit."""
-    m = _LATTICE - 1
-    fx, fy, fz = np.floor(x), np.floor(y), np.floor(z)
-    base = (fx.astype(np.intp) & m) * (_PAD * _PAD)
-    base += (fy.astype(np.intp) & m) * _PAD
-    base += fz.astype(np.intp) & m
-    wx, wy, wz = x - fx, y - fy, z - fz
-    for w in (wx, wy, wz):
-        w *= w * (3.0 - 2.0 * w)
-    s1, s2 = _PAD, _PAD * _PAD
-    c = [np.take(lattice, base + o) for o in (0, 1, s1, s1 + 1, s2, s2 + 1, s2 + s1, s2 + s1 + 1)]
-    e = [c[k] + wz * (c[k + 1] - c[k]) for k in (0, 2, 4, 6)]
-    f0 = e[0] + wy * (e[1] - e[0])
-    f1 = e[2] + wy * (e[3] - e[2])
-    f1 -= f0
-    f1 *= wx
-    f1 += f0
-    return f1
+def _lookup(noise: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The noise image at (u, v) lattice cells (any reals; wrapped), bilinearly interpolated."""
+    n = len(u)
+    size = -(-max(n, 1) // _ROW) * _ROW
+    maps = []
+    for coord in (u, v):
+        texel = np.empty(size, dtype=np.float32)
+        texel[n:] = 0.0
+        np.multiply(coord, _TEXELS, out=texel[:n])
+        # wrap here: cv2.remap keeps coordinates in 16 bits
+        texel -= np.floor(texel * (1.0 / _NOISE_SIZE)) * _NOISE_SIZE
+        maps.append(texel.reshape(-1, _ROW))
+    out = cv2.remap(noise, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1)[:n]
 
 
 def _cell_value(lattice: np.ndarray, i: np.ndarray, j: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """The lattice value at integer cell (i, j, k): a random number per cell."""
+    """A random number in [0, 1) per integer cell (i, j), varied by ``k``."""
     m = _LATTICE - 1
-    idx = (i.astype(np.intp) & m) * (_PAD * _PAD)
-    idx += (j.astype(np.intp) & m) * _PAD
-    idx += k.astype(np.intp) & m
+    kk = k.astype(np.intp)
+    idx = ((i.astype(np.intp) + 17 * kk) & m) * _LATTICE
+    idx += (j.astype(np.intp) + 31 * kk) & m
     return np.take(lattice, idx)
 
 
@@ -781,14 +805,23 @@ def _smoothstep(a: float, b: float, x: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Hits:
-    """Hit points of one material group and their per-point material parameters."""
+    """Hit points of one material group and their per-point material parameters.
+
+    ``s``, ``t`` are the planar texture coordinates (metres) across the dominant axis of the
+    face normal; ``ou``, ``ov``, ``ow`` the material's noise offsets, varied per axis.
+    """
 
     x: np.ndarray
     y: np.ndarray
     z: np.ndarray
+    s: np.ndarray
+    t: np.ndarray
     footprint: np.ndarray
     mat: np.ndarray
     axis: np.ndarray
+    ou: np.ndarray
+    ov: np.ndarray
+    ow: np.ndarray
     params: dict[str, np.ndarray]
 
     def get(self, name: str) -> np.ndarray:
@@ -796,30 +829,17 @@ class _Hits:
         return np.take(self.params[name], self.mat)
 
     def subset(self, sel: np.ndarray) -> _Hits:
-        return _Hits(
-            self.x[sel],
-            self.y[sel],
-            self.z[sel],
-            self.footprint[sel],
-            self.mat[sel],
-            self.axis[sel],
-            self.params,
-        )
-
-    def offsets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.get("offset0"), self.get("offset1"), self.get("offset2")
+        fields = (self.x, self.y, self.z, self.s, self.t, self.footprint, self.mat, self.axis)
+        offsets = (self.ou, self.ov, self.ow)
+        return _Hits(*(f[sel] for f in fields), *(o[sel] for o in offsets), self.params)
 
     def along(self) -> np.ndarray:
-        """Coordinate along the material's direction vector."""
+        """Coordinate (metres) along the material's direction vector."""
         return (
             self.x * self.get("direction0")
             + self.y * self.get("direction1")
             + self.z * self.get("direction2")
         )
-
-    def planar(self) -> tuple[np.ndarray, np.ndarray]:
-        """Texture coordinates in the plane across the face normal's dominant axis."""
-        return np.where(self.axis == 0, self.y, self.x), np.where(self.axis == 2, self.y, self.z)
 
 
 def _albedo(
@@ -832,11 +852,17 @@ def _albedo(
     axis: np.ndarray,
 ) -> np.ndarray:
     """Surface colour (M, 3) of material ``mat`` at the points, anti-aliased for ``footprint``."""
-    lat = scene.lattice
-    hits = _Hits(x, y, z, footprint, mat, axis, scene.params)
-    ox, oy, oz = hits.offsets()
+    noise = scene.noise
+    params = scene.params
+    s = np.where(axis == 0, y, x)
+    t = np.where(axis == 2, y, z)
+    shift = axis.astype(np.float32)
+    ou = np.take(params["offset0"], mat) + 91.7 * shift
+    ov = np.take(params["offset1"], mat) + 37.3 * shift
+    ow = np.take(params["offset2"], mat) + shift
+    hits = _Hits(x, y, z, s, t, footprint, mat, axis, ou, ov, ow, params)
     inv = hits.get("base_inv_cell")
-    mix = _smoothstep(0.3, 0.7, _noise(lat, x * inv + ox, y * inv + oy, z * inv + oz))
+    mix = _smoothstep(0.3, 0.7, _lookup(noise, s * inv + ou, t * inv + ov))
 
     pattern = hits.get("pattern")
     value = np.zeros(len(x), dtype=np.float32)
@@ -845,26 +871,20 @@ def _albedo(
         if kind == Pattern.PLAIN:
             continue
         sel = np.nonzero(pattern == kind)[0]
-        value[sel], bright[sel] = _PATTERN_FUNCS[Pattern(kind)](hits.subset(sel), lat)
+        value[sel], bright[sel] = _PATTERN_FUNCS[Pattern(kind)](hits.subset(sel), scene)
     value *= hits.get("strength")
 
     detail = np.zeros(len(x), dtype=np.float32)
     cell = hits.get("detail_cell")
     for k, weight in enumerate(_DETAIL_WEIGHTS):
         fade = _fade(cell, footprint, 1.5, 3.0)
-        live = np.nonzero(fade > 0)[0]
-        if len(live):
-            s = 11.3 * (k + 1)
-            inv = 1.0 / cell[live]
-            n = _noise(
-                lat,
-                x[live] * inv + (ox[live] + s),
-                y[live] * inv + (oy[live] + 2.7 * s),
-                z[live] * inv + (oz[live] + 1.9 * s),
-            )
+        if np.any(fade > 0):
+            inv = 1.0 / cell
+            n = _lookup(noise, s * inv + (ou + 11.3 * (k + 1)), t * inv + (ov + 27.1 * (k + 1)))
             n -= 0.5
-            n *= (2.0 * weight) * fade[live]
-            detail[live] += n
+            n *= fade
+            n *= 2.0 * weight
+            detail += n
         cell = cell * _LACUNARITY
     detail *= hits.get("detail_amp")
     detail += 1.0
@@ -889,67 +909,59 @@ def _edge_distance(u: np.ndarray) -> np.ndarray:
 PatternResult = tuple[np.ndarray, np.ndarray]  # pattern weight in [0, 1], brightness factor
 
 
-def _stripes(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _stripes(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
-    ox, oy, oz = h.offsets()
     inv = 1.0 / (2.5 * period)
-    warp = _noise(lat, h.x * inv + oy, h.y * inv + oz, h.z * inv + ox)
+    warp = _lookup(scene.noise, h.s * inv + h.ov, h.t * inv + h.ow)
     u = h.along() / period + 0.8 * warp
     value = np.clip(0.5 + 1.2 * np.sin(2.0 * np.pi * u), 0.0, 1.0)
     fade = _fade(period, h.footprint, 3.0, 6.0)
     return 0.5 + (value - 0.5) * fade, np.ones_like(value)
 
 
-def _tiles(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _tiles(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
-    ox, oy, oz = h.offsets()
-    s, t = h.planar()
-    su, tv = s / period + ox, t / period + oy
+    su, tv = h.s / period + h.ou, h.t / period + h.ov
     i, j = np.floor(su), np.floor(tv)
     parity = (i + j) % 2.0
     edge = np.minimum(_edge_distance(su), _edge_distance(tv)) * period
     value = 0.5 + (parity - 0.5) * _smoothstep(0.0, 1.0, edge / h.footprint)
-    tint = _cell_value(lat, i, j, oz + h.axis)
+    tint = _cell_value(scene.lattice, i, j, h.ow)
     fade = _fade(period, h.footprint, 2.0, 4.0)
     return 0.5 + (value - 0.5) * fade, 1.0 + 0.5 * (tint - 0.5) * fade
 
 
-def _bricks(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _bricks(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
     fp = h.footprint
-    ox, oy, oz = h.offsets()
-    s, t = h.planar()
-    tv = t / period + oy
+    tv = h.t / period + h.ov
     row = np.floor(tv)
-    su = s / (2.0 * period) + 0.5 * row + ox
+    su = h.s / (2.0 * period) + 0.5 * row + h.ou
     col = np.floor(su)
     edge = np.minimum(_edge_distance(su) * 2.0 * period, _edge_distance(tv) * period)
     mortar = 0.08 * period
     value = 1.0 - _smoothstep(0.0, 1.0, (edge - mortar + fp) / (2.0 * fp))
-    tint = _cell_value(lat, col, row, oz + 3 * h.axis)
+    tint = _cell_value(scene.lattice, col, row, h.ow + 3.0)
     fade = _fade(period, fp, 2.0, 4.0)
     coverage = 0.16  # mean mortar fraction, what a blurred wall shows
     return coverage + (value - coverage) * fade, 1.0 + 0.5 * (tint - 0.5) * fade
 
 
-def _spots(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _spots(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
-    ox, oy, oz = h.offsets()
     inv = 1.0 / period
-    n = _noise(lat, h.x * inv + oz, h.y * inv + ox, h.z * inv + oy)
+    n = _lookup(scene.noise, h.s * inv + h.ow, h.t * inv + h.ou)
     value = _smoothstep(0.56, 0.7, n)
     fade = _fade(period, h.footprint, 2.0, 4.0)
     mean = 0.2
     return mean + (value - mean) * fade, np.ones_like(value)
 
 
-def _marble(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _marble(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
-    ox, oy, oz = h.offsets()
     inv = 1.0 / period
-    n1 = _noise(lat, h.x * inv + oy, h.y * inv + ox, h.z * inv + oz)
-    inv2 = 2.0 * inv
-    n2 = _noise(lat, h.x * inv2 + ox, h.y * inv2 + oz, h.z * inv2 + oy)
+    n1 = _lookup(scene.noise, h.s * inv + h.ov, h.t * inv + h.ou)
+    n2 = _lookup(scene.noise, h.s * (2.0 * inv) + h.ow, h.t * (2.0 * inv) + h.ov)
     u = h.along() / period + 2.0 * n1 + 0.8 * n2
     value = (0.5 + 0.5 * np.sin(2.0 * np.pi * u)) ** 4
     fade = _fade(period, h.footprint, 4.0, 8.0)
@@ -957,16 +969,14 @@ def _marble(h: _Hits, lat: np.ndarray) -> PatternResult:
     return mean + (value - mean) * fade, np.ones_like(value)
 
 
-def _planks(h: _Hits, lat: np.ndarray) -> PatternResult:
+def _planks(h: _Hits, scene: SyntheticScene) -> PatternResult:
     period = h.get("period")
     fp = h.footprint
-    ox, oy, oz = h.offsets()
-    s, t = h.planar()
-    tv = t / period + oy
+    tv = h.t / period + h.ov
     row = np.floor(tv)
-    su = s / (7.0 * period) + 0.37 * row + ox
+    su = h.s / (7.0 * period) + 0.37 * row + h.ou
     plank = np.floor(su)
-    grain_noise = _noise(lat, s * (1.5 / period) + oz, tv * 4.0, plank + 7.0 * row)
+    grain_noise = _lookup(scene.noise, h.s * (1.5 / period) + h.ow, tv * 4.0 + 13.7 * plank)
     grain = (0.5 + 0.5 * np.sin(2.0 * np.pi * (tv * 5.0 + 2.0 * grain_noise))) ** 2
     grain_fade = _fade(period / 5.0, fp, 2.0, 4.0)
     value = 0.4 * (0.375 + (grain - 0.375) * grain_fade)
@@ -974,7 +984,7 @@ def _planks(h: _Hits, lat: np.ndarray) -> PatternResult:
     seam = 1.0 - _smoothstep(0.0, 1.0, (edge - 0.004 + fp) / (2.0 * fp))
     fade = _fade(period, fp, 2.0, 4.0)
     value = np.maximum(value, seam * fade)
-    tint = _cell_value(lat, plank, row, oz + 5 * h.axis)
+    tint = _cell_value(scene.lattice, plank, row, h.ow + 5.0)
     return value, 1.0 + 0.45 * (tint - 0.5) * fade
 
 

@@ -1,4 +1,4 @@
-"""Patch flow: for every patch-to-frame edge a target pixel (reprojection + residual) and confidence.
+"""Patch flow: per patch-to-frame edge a target pixel (reprojection + residual) and a confidence.
 
 The classical implementation is pyramidal Lucas-Kanade (OpenCV): each patch is aligned from its
 host frame into the target frame, starting at its current reprojection; the confidence falls with
@@ -72,7 +72,11 @@ class LKFlow:
             criteria=self.criteria,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )
-        return out.reshape(-1, 2).astype(np.float64), status.reshape(-1) > 0, err.reshape(-1)
+        return (
+            out.reshape(-1, 2).astype(np.float64),
+            status.reshape(-1) > 0,
+            err.reshape(-1).astype(np.float64),
+        )
 
     def track(
         self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray | None = None
@@ -86,13 +90,17 @@ class LKFlow:
         forward, ok_f, photo = self._lk(src, dst, points, guess, self.levels)
         back, ok_b, _ = self._lk(dst, src, forward, points, self.levels)
         fb = np.linalg.norm(back - points, axis=1)
+        photo = np.where(np.isfinite(photo), np.minimum(photo, 1e6), 1e6)
+        fb = np.where(np.isfinite(fb), np.minimum(fb, 1e6), 1e6)
         inside = (
-            (forward[:, 0] >= 0) & (forward[:, 0] <= w - 1)
-            & (forward[:, 1] >= 0) & (forward[:, 1] <= h - 1)
+            (forward[:, 0] >= 0)
+            & (forward[:, 0] <= w - 1)
+            & (forward[:, 1] >= 0)
+            & (forward[:, 1] <= h - 1)
         )
         conf = 1.0 / (1.0 + (fb / self.fb_threshold) ** 2)
         conf *= 1.0 / (1.0 + (photo / self.photo_threshold) ** 2)
-        conf = np.where(ok_f & ok_b & inside & np.isfinite(fb), conf, 0.0)
+        conf = np.where(ok_f & ok_b & inside, conf, 0.0)
         forward = np.where(np.isfinite(forward), forward, guess)
         return FlowResult(forward, conf)
 
@@ -111,7 +119,9 @@ class LKFlow:
         pairs = np.stack([hosts, targets], axis=1) if len(hosts) else np.zeros((0, 2), int)
         for host, target in np.unique(pairs, axis=0):
             sel = np.nonzero((hosts == host) & (targets == target))[0]
-            result = self.track(images[int(host)], images[int(target)], centres[sel], reprojections[sel])
+            result = self.track(
+                images[int(host)], images[int(target)], centres[sel], reprojections[sel]
+            )
             out[sel] = result.targets
             conf[sel] = result.confidence
         return FlowResult(out, conf)

@@ -70,7 +70,7 @@ class Tracker:
         self.calib = intrinsics.vector
         self.backend = backend
         self.flow = flow
-        self.coarse = LKFlow(window=21, levels=3)
+        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame alignment of live patches
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
@@ -135,7 +135,9 @@ class Tracker:
         if good.sum() < 30:
             self._restart_initialization(frame, grey)
             return
-        parallax = np.median(np.linalg.norm(tracked.targets[good] - self._init_tracks[0][good], axis=1))
+        parallax = np.median(
+            np.linalg.norm(tracked.targets[good] - self._init_tracks[0][good], axis=1)
+        )
         if parallax < cfg["init_min_parallax"]:
             if len(self._init_buffer) > 4 * cfg["init_frames"]:
                 self._restart_initialization(frame, grey)  # still camera: slide the buffer
@@ -153,7 +155,6 @@ class Tracker:
 
     def _two_view_init(self, good: np.ndarray) -> bool:
         """Relative pose and patch depths of the first and last buffered frames."""
-        cfg = self.cfg
         p0 = self._init_tracks[0][good]
         p1 = self._init_tracks[-1][good]
         K = self.intrinsics.K
@@ -221,7 +222,9 @@ class Tracker:
         self._init_tracks = []
         return True
 
-    def _pnp(self, points: np.ndarray, pixels: np.ndarray, guess: np.ndarray | None) -> np.ndarray | None:
+    def _pnp(
+        self, points: np.ndarray, pixels: np.ndarray, guess: np.ndarray | None
+    ) -> np.ndarray | None:
         """Camera-to-world pose of a frame observing world ``points`` at ``pixels``."""
         if len(points) < 6:
             return None
@@ -231,8 +234,16 @@ class Tracker:
             rvec = cv2.Rodrigues(t_cw[:3, :3])[0]
             tvec = t_cw[:3, 3].reshape(3, 1).copy()
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                points, pixels, K, None, rvec, tvec, useExtrinsicGuess=True,
-                iterationsCount=50, reprojectionError=3.0, flags=cv2.SOLVEPNP_ITERATIVE,
+                points,
+                pixels,
+                K,
+                None,
+                rvec,
+                tvec,
+                useExtrinsicGuess=True,
+                iterationsCount=50,
+                reprojectionError=3.0,
+                flags=cv2.SOLVEPNP_ITERATIVE,
             )
         else:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -260,7 +271,7 @@ class Tracker:
             predicted = pose_prev @ step.matrix()
         else:
             predicted = pose_prev
-        hosts = frames[-cfg["patch_lifetime"]:]
+        hosts = frames[-cfg["patch_lifetime"] :]
         live = np.concatenate([self.graph.patches_of(h) for h in hosts])
         depth = self.backend.depths(live)
         # positions of live patches in the previous frame: measured flow where known
@@ -273,7 +284,8 @@ class Tracker:
         timings["flow"] += time.perf_counter() - t0
         # PnP on the coarse tracks refines the predicted pose
         t1 = time.perf_counter()
-        good = (coarse.confidence > 0.3) & front
+        # patches of the previous frame have no measured depth yet: they cannot locate the camera
+        good = (coarse.confidence > 0.3) & front & (self.graph.host[live] != prev)
         points = self._world_points(live[good], depth[good])
         pose = self._pnp(points, coarse.targets[good], predicted)
         if pose is None or not np.all(np.isfinite(pose)):
@@ -284,7 +296,9 @@ class Tracker:
         self.records.append(FrameRecord(frame.timestamp, n))
         self.graph.frames.append(n)
         self.backend.add_pose(n, pose)
-        start_guess = {int(k): coarse.targets[r] for r, k in enumerate(live) if coarse.confidence[r] > 0}
+        start_guess = {
+            int(k): coarse.targets[r] for r, k in enumerate(live) if coarse.confidence[r] > 0
+        }
         t2 = time.perf_counter()
         self._last_flow = {}
         for h in hosts:
@@ -314,7 +328,9 @@ class Tracker:
         t = time.perf_counter()
         centres = self.sampler.sample(frame.image, self.cfg["patches_per_frame"])
         ids = self.graph.add_patches(n, centres, self._colours(frame.image, centres))
-        recent = np.concatenate([self.graph.patches_of(h) for h in self.graph.frames[-4:-1]] or [[]])
+        recent = np.concatenate(
+            [self.graph.patches_of(h) for h in self.graph.frames[-4:-1]] or [[]]
+        )
         recent = recent.astype(np.int64)
         inv = np.median(self.backend.depths(recent)) if len(recent) else 1.0
         inv = float(inv) if np.isfinite(inv) and inv > 0 else 1.0
@@ -350,12 +366,19 @@ class Tracker:
                 self.backend.remove(name)
                 self.graph.edges.pop(name, None)
             return
-        edge_set = EdgeSet(host, target, ids[keep], guesses[keep], result.targets[keep],
-                           result.confidence[keep])
+        edge_set = EdgeSet(
+            host, target, ids[keep], guesses[keep], result.targets[keep], result.confidence[keep]
+        )
         t = time.perf_counter()
         factor = make_pair_factor(
-            X(host), X(target), [D(k) for k in edge_set.patches], self.calib,
-            self.graph.centre[edge_set.patches], edge_set.targets, edge_set.weights, self.huber,
+            X(host),
+            X(target),
+            [D(k) for k in edge_set.patches],
+            self.calib,
+            self.graph.centre[edge_set.patches],
+            edge_set.targets,
+            edge_set.weights,
+            self.huber,
         )
         self.graph.edges[name] = edge_set
         self.backend.set_batch(name, BatchKind.WINDOW, [factor], {"host": host, "target": target})
@@ -370,7 +393,9 @@ class Tracker:
             reproj, valid = self._reproject(ids, self.backend.depths(ids), pose)
             moved = np.linalg.norm(reproj - edge_set.guesses, axis=1)
             if np.max(moved) > threshold:
-                guesses = np.where((valid & self._inside(reproj))[:, None], reproj, edge_set.guesses)
+                guesses = np.where(
+                    (valid & self._inside(reproj))[:, None], reproj, edge_set.guesses
+                )
                 t = time.perf_counter()
                 self._measure_edges(edge_set.host, n, ids, guesses)
                 self.stats.timings["flow"] += time.perf_counter() - t
@@ -411,20 +436,22 @@ class Tracker:
         return float(np.mean(np.linalg.norm(reproj[valid] - self.graph.centre[ids][valid], axis=1)))
 
     def _freeze_old_batches(self) -> None:
-        window = set(self.graph.frames[-self.cfg["optimization_window"]:])
+        window = set(self.graph.frames[-self.cfg["optimization_window"] :])
         for edge_set in self.graph.edges.values():
             if edge_set.target not in window:
                 registry = self.backend.registry
                 if edge_set.name in registry and registry[edge_set.name].kind == BatchKind.WINDOW:
                     self.backend.freeze(edge_set.name)
-        keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1:])
+        keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1 :])
         for frame in [f for f in self.images if f not in keep]:
             del self.images[frame]
 
     # helpers ----------------------------------------------------------------------------------
     def _reproject(self, ids: np.ndarray, depth: np.ndarray, target_pose: np.ndarray):
         hosts = self.graph.host[ids]
-        host_poses = np.stack([self.backend.pose(h) for h in hosts]) if len(ids) else np.zeros((0, 4, 4))
+        host_poses = (
+            np.stack([self.backend.pose(h) for h in hosts]) if len(ids) else np.zeros((0, 4, 4))
+        )
         targets = np.broadcast_to(target_pose, host_poses.shape)
         return reproject(host_poses, targets, self.graph.centre[ids], depth, self.calib)
 
@@ -433,14 +460,20 @@ class Tracker:
         c = self.graph.centre[ids]
         rays = np.stack([(c[:, 0] - cx) / fx, (c[:, 1] - cy) / fy, np.ones(len(c))], axis=1)
         cam = rays / np.maximum(depth, 1e-6)[:, None]
-        poses = np.stack([self.backend.pose(h) for h in self.graph.host[ids]]) if len(ids) else np.zeros((0, 4, 4))
+        poses = (
+            np.stack([self.backend.pose(h) for h in self.graph.host[ids]])
+            if len(ids)
+            else np.zeros((0, 4, 4))
+        )
         return np.einsum("nij,nj->ni", poses[:, :3, :3], cam) + poses[:, :3, 3]
 
     def _inside(self, pixels: np.ndarray, margin: float = 4.0) -> np.ndarray:
         w, h = self.intrinsics.width, self.intrinsics.height
         return (
-            (pixels[:, 0] >= margin) & (pixels[:, 0] <= w - 1 - margin)
-            & (pixels[:, 1] >= margin) & (pixels[:, 1] <= h - 1 - margin)
+            (pixels[:, 0] >= margin)
+            & (pixels[:, 0] <= w - 1 - margin)
+            & (pixels[:, 1] >= margin)
+            & (pixels[:, 1] <= h - 1 - margin)
         )
 
     @staticmethod
@@ -448,4 +481,8 @@ class Tracker:
         xy = np.round(centres).astype(int)
         xy[:, 0] = np.clip(xy[:, 0], 0, image.shape[1] - 1)
         xy[:, 1] = np.clip(xy[:, 1], 0, image.shape[0] - 1)
-        return image[xy[:, 1], xy[:, 0]] if image.ndim == 3 else np.repeat(image[xy[:, 1], xy[:, 0], None], 3, 1)
+        return (
+            image[xy[:, 1], xy[:, 0]]
+            if image.ndim == 3
+            else np.repeat(image[xy[:, 1], xy[:, 0], None], 3, 1)
+        )

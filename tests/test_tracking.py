@@ -1,0 +1,123 @@
+"""Tracking end to end on short synthetic sequences and on the real EuRoC snippet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mgslam.backend.snapshot import load_snapshot
+from mgslam.config import load_config
+from mgslam.data.detect import open_sequence
+from mgslam.data.frame import Frame
+from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
+from mgslam.eval.metrics import ate
+from mgslam.eval.trajectory import Trajectory, read_tum
+from mgslam.slam import run_slam
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FRAMES = 30
+
+
+class FrameList:
+    """A minimal in-memory reader of rendered frames."""
+
+    kind = "synthetic"
+    name = "synthetic-test"
+    root = Path("synthetic-test")
+
+    def __init__(self, frames: list[Frame], gt: Trajectory):
+        self.frames = frames
+        self.gt = gt
+        self.intrinsics = frames[0].intrinsics
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __iter__(self):
+        return iter(self.frames)
+
+    def ground_truth(self) -> Trajectory:
+        return self.gt
+
+
+@pytest.fixture(scope="module")
+def loop_frames() -> FrameList:
+    """The first frames of the built-in loop at 320x240."""
+    intrinsics = synthetic_intrinsics(320, 240)
+    path = camera_path("loop", 400, 15.0, 0).subset(np.arange(FRAMES))
+    scene = build_scene(0)
+    frames = [
+        Frame(i, float(t), render_view(scene, pose, intrinsics)[0], intrinsics, pose)
+        for i, (t, pose) in enumerate(zip(path.timestamps, path.poses, strict=True))
+    ]
+    return FrameList(frames, path)
+
+
+def _config(backend: str):
+    return load_config("synthetic", overrides=[{"backend": {"kind": backend}}])
+
+
+@pytest.fixture(scope="module")
+def isam2_run(loop_frames: FrameList, tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("isam2")
+    return run_slam(loop_frames, _config("isam2"), out, progress=False)
+
+
+def test_isam2_tracks_the_loop_start(isam2_run, loop_frames: FrameList) -> None:
+    traj = isam2_run.trajectory
+    assert np.all(np.isfinite(traj.poses))
+    # every frame from initialization on has a pose; keyframes are a subset
+    assert len(traj) >= FRAMES - 10
+    assert 2 <= len(isam2_run.keyframes) < len(traj)
+    result = ate(loop_frames.gt, traj, "sim3", 0.01)
+    path = loop_frames.gt.subset(np.arange(FRAMES)).path_length()
+    assert result.rmse < 0.02 * path, (result.rmse, path)
+
+
+def test_run_folder_contents(isam2_run) -> None:
+    out = isam2_run.out_dir
+    written = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(written.positions, isam2_run.trajectory.positions, atol=1e-6)
+    assert len(read_tum(out / "keyframes.tum")) == len(isam2_run.keyframes)
+    summary = isam2_run.summary
+    assert summary["frames"] == FRAMES and summary["initialized"]
+    assert summary["factors"] > 0 and summary["variables"] > 0
+    assert "ate" in summary and (out / "trajectory.png").stat().st_size > 0
+    snap = load_snapshot(out / "graph.npz")
+    assert len(snap["frames"]) == summary["keyframes"]
+    assert len(snap["edge_patch"]) == summary["edges"] > 0
+    assert np.all(np.isin(snap["edge_target"], snap["frames"]))
+
+
+def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path) -> None:
+    short = FrameList(loop_frames.frames[:20], loop_frames.gt)
+    batch = run_slam(short, _config("batch"), tmp_path / "batch", progress=False)
+    isam = run_slam(short, _config("isam2"), tmp_path / "isam", progress=False)
+    a = ate(loop_frames.gt, batch.trajectory, "sim3", 0.01).rmse
+    b = ate(loop_frames.gt, isam.trajectory, "sim3", 0.01).rmse
+    path = loop_frames.gt.subset(np.arange(20)).path_length()
+    assert a < 0.02 * path and b < 0.02 * path
+    # same graph, two solvers: the trajectories agree far better than either matches the truth
+    k = ate(loop_frames.gt, batch.trajectory, "sim3", 0.01).est_aligned
+    i = ate(loop_frames.gt, isam.trajectory, "sim3", 0.01).est_aligned
+    gap = np.sqrt(np.mean(np.sum((k.positions - i.positions) ** 2, axis=1)))
+    print(f"ATE batch {a:.5f} m, isam2 {b:.5f} m, gap {gap:.5f} m")
+    assert gap < 0.5 * max(a, b) + 1e-3 * path
+
+
+def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
+    root = SHARED / "euroc_v101_micro"
+    if not root.is_dir():
+        pytest.skip(f"{root} is absent (../shared/data holds the real EuRoC snippet)")
+    reader = open_sequence(root, width=320, height=240)
+    result = run_slam(reader, load_config("euroc"), tmp_path / "run", progress=False)
+    summary = result.summary
+    assert summary["frames"] == 95
+    # 1.5 cm of motion: either it waits for parallax, or every pose it writes is finite and small
+    assert np.all(np.isfinite(result.trajectory.poses))
+    if summary["initialized"]:
+        assert np.abs(result.trajectory.positions).max() < 100.0
+    else:
+        assert len(summary["lost_frames"]) == 95
