@@ -32,8 +32,9 @@ flow:
 backend:
   kind: isam2               # isam2 | batch
   huber: 1.5                # px; 0 disables the robust loss
-  relinearize_threshold: 0.01
-  relinearize_skip: 1
+  relinearize_threshold: 0.01         # pose tangent change that triggers relinearization
+  depth_relinearize_threshold: 0.01   # the same for inverse depths
+  relinearize_skip: 10
   pose_prior_sigma: 1.0e-4
   scale_prior_sigma: 1.0e-3
   depth_prior_sigma: 2.0    # weak prior on each inverse depth (keeps unobserved patches bounded)

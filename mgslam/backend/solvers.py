@@ -44,6 +44,7 @@ class GraphBackend:
     """State shared by both solvers: the batch registry and the current estimate."""
 
     relinearize_threshold: float = 0.01
+    depth_relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     registry: BatchRegistry = field(default_factory=BatchRegistry)
     estimate: gtsam.Values = field(default_factory=gtsam.Values)
@@ -118,7 +119,10 @@ class ISAM2Backend(GraphBackend):
     def __post_init__(self) -> None:
         super().__post_init__()
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(self.relinearize_threshold)
+        thresholds = gtsam.ISAM2ThresholdMap()
+        thresholds.insert(("x", np.full(6, self.relinearize_threshold)))
+        thresholds.insert(("d", np.array([self.depth_relinearize_threshold])))
+        params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = self.relinearize_skip
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
@@ -179,6 +183,7 @@ def make_backend(kind: str, config: Mapping) -> GraphBackend:
     options = dict(
         relinearize_threshold=config["relinearize_threshold"],
         relinearize_skip=config["relinearize_skip"],
+        depth_relinearize_threshold=config["depth_relinearize_threshold"],
     )
     if kind == "isam2":
         return ISAM2Backend(**options)

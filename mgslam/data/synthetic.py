@@ -21,7 +21,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
-from mgslam.atomic import atomic_open, write_json
+from mgslam.atomic import write_json
 from mgslam.camera import Intrinsics
 from mgslam.data.synthetic_scene import (
     ROOM_MAX,
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 DEPTH_SCALE = 5000.0  # TUM: depth png value = metres * 5000
-GENERATOR_VERSION = 1  # bump when renders change, so cached sequences are rendered again
+GENERATOR_VERSION = 2  # bump when renders change, so cached sequences are rendered again
 WALL_MARGIN = 0.5  # metres a camera keeps from walls, floor and ceiling
 FURNITURE_CLEARANCE = 0.35  # metres a camera keeps from any furniture's bounding box
 DEFAULT_NAME = "loop-400-15hz-s0"
@@ -184,7 +184,7 @@ def _place(traj: Trajectory, scene: SyntheticScene, where: Path) -> tuple[Trajec
     """Rotate level, scale down only if needed, and move ``traj`` clear of walls and furniture."""
     g = _level_rotation(traj.poses)
     pos = traj.positions @ g.T
-    lo_room, hi_room = ROOM_MIN + WALL_MARGIN, ROOM_MAX - WALL_MARGIN
+    lo_room, hi_room = ROOM_MIN + (WALL_MARGIN + 1e-6), ROOM_MAX - (WALL_MARGIN + 1e-6)
     extent = pos.max(axis=0) - pos.min(axis=0)
     ratio = (hi_room - lo_room) / np.maximum(extent, 1e-9)
     scale = float(min(1.0, ratio.min()))
@@ -220,6 +220,7 @@ def _place(traj: Trajectory, scene: SyntheticScene, where: Path) -> tuple[Trajec
 
 
 def _apply(traj: Trajectory, g: np.ndarray, scale: float, offset: np.ndarray) -> Trajectory:
+    """Rotate by ``g``, scale positions and shift them by ``offset``."""
     poses = traj.poses.copy()
     poses[:, :3, :3] = np.einsum("ij,njk->nik", g, poses[:, :3, :3])
     poses[:, :3, 3] = traj.positions @ g.T * scale + offset
@@ -227,6 +228,7 @@ def _apply(traj: Trajectory, g: np.ndarray, scale: float, offset: np.ndarray) ->
 
 
 def _path_kind(path: str | Path) -> str:
+    """ "loop", "line" or "file"; MgslamError for anything else."""
     text = str(path)
     if text in ("loop", "line"):
         return text
@@ -254,6 +256,7 @@ def camera_path(
 def _camera_path(
     kind: str | Path, frames: int, rate: float, seed: int, scene: SyntheticScene | None = None
 ) -> tuple[Trajectory, dict[str, Any]]:
+    """The trajectory and, for a file path, how it was placed in the room."""
     _check_numbers(frames, rate, seed)
     which = _path_kind(kind)
     stamps = np.arange(frames) / rate
@@ -267,6 +270,7 @@ def _camera_path(
 
 
 def _check_numbers(frames: int, rate: float, seed: int) -> None:
+    """MgslamError unless frames, rate and seed are usable."""
     if isinstance(frames, bool) or not isinstance(frames, int | np.integer) or frames < 2:
         raise MgslamError(f"frames must be an integer of at least 2, not {frames!r}")
     if not (isinstance(rate, int | float) and math.isfinite(rate) and 0.0 < rate <= 1000.0):
@@ -279,6 +283,7 @@ def _check_numbers(frames: int, rate: float, seed: int) -> None:
 
 
 def _check_target(out: Path, overwrite: bool) -> None:
+    """MgslamError where ``out`` may not be (over)written."""
     if out.exists() and not out.is_dir():
         raise MgslamError("exists and is not a folder", out)
     if out.is_dir() and any(out.iterdir()):
@@ -289,6 +294,7 @@ def _check_target(out: Path, overwrite: bool) -> None:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
+    """Write an image; MgslamError where that fails."""
     if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
         raise MgslamError("cannot write image", path)
 
@@ -308,9 +314,13 @@ def render_sequence(
 
     The folder appears complete or not at all (rendered into ``.<name>.tmp`` beside it, then
     renamed). An existing non-empty ``out`` is refused unless ``overwrite`` is set and it holds a
-    previous synthetic sequence.
+    previous synthetic sequence (a ``synthetic.json``).
     """
-    out = Path(out)
+    out = Path(out).expanduser()
+    target = out.resolve()
+    if not target.name:
+        raise MgslamError("not a folder that can be created", out)
+    _check_numbers(frames, rate, seed)
     for name, value in (("width", width), ("height", height)):
         if (
             isinstance(value, bool)
@@ -318,14 +328,39 @@ def render_sequence(
             or not 16 <= value <= 4096
         ):
             raise MgslamError(f"{name} must be an integer from 16 to 4096, not {value!r}")
-    _check_target(out, overwrite)
+    kind = _path_kind(path)
+    _check_target(target, overwrite)
     scene = build_scene(int(seed))
     traj, placement = _camera_path(path, frames, rate, seed, scene)
     clearance = float(scene.clearance(traj.positions).min())
     if clearance < 0.3:  # guards the built-in paths against layout changes
         raise RuntimeError(f"camera path comes {clearance:.2f} m close to furniture")
     intrinsics = synthetic_intrinsics(int(width), int(height))
-    tmp = out.parent / f".{out.name}.tmp"
+    info: dict[str, Any] = {
+        "generator": "mgslam synthetic",
+        "version": GENERATOR_VERSION,
+        "path": kind if kind != "file" else str(Path(path).resolve()),
+        "path_kind": kind,
+        "frames": len(traj),
+        "frames_requested": int(frames),
+        "rate": float(rate),
+        "seed": int(seed),
+        "width": int(width),
+        "height": int(height),
+        "path_length_m": round(traj.path_length(), 4),
+        "intrinsics": {
+            "fx": intrinsics.fx,
+            "fy": intrinsics.fy,
+            "cx": intrinsics.cx,
+            "cy": intrinsics.cy,
+        },
+        "depth_scale": DEPTH_SCALE,
+        "room_m": [ROOM_MIN.tolist(), ROOM_MAX.tolist()],
+        "min_furniture_clearance_m": round(clearance, 4),
+    }
+    if placement:
+        info["placement"] = placement
+    tmp = target.parent / f".{target.name}.tmp"
     try:
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -335,36 +370,11 @@ def render_sequence(
         raise MgslamError(f"cannot create the output folder: {exc.strerror or exc}", out) from None
     try:
         stamps = [f"{t:.6f}" for t in traj.timestamps]
-        _render_frames(scene, traj, intrinsics, stamps, tmp, progress, out.name)
-        _write_lists(tmp, stamps, str(path))
-        write_tum(tmp / "groundtruth.txt", traj)
-        with atomic_open(tmp / "calibration.txt") as handle:
-            k = intrinsics
-            handle.write(f"{k.fx:.6f} {k.fy:.6f} {k.cx:.6f} {k.cy:.6f}\n")
-        kind = _path_kind(path)
-        info: dict[str, Any] = {
-            "generator": "mgslam synthetic",
-            "version": GENERATOR_VERSION,
-            "path": kind if kind != "file" else str(Path(path).resolve()),
-            "path_kind": kind,
-            "frames": len(traj),
-            "frames_requested": int(frames),
-            "rate": float(rate),
-            "seed": int(seed),
-            "width": int(width),
-            "height": int(height),
-            "path_length_m": round(traj.path_length(), 4),
-            "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy},
-            "depth_scale": DEPTH_SCALE,
-            "room_m": [ROOM_MIN.tolist(), ROOM_MAX.tolist()],
-            "min_furniture_clearance_m": round(clearance, 4),
-        }
-        if placement:
-            info["placement"] = placement
-        write_json(tmp / "synthetic.json", info)
-        if out.is_dir():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
+        _render_frames(scene, traj, intrinsics, stamps, tmp, progress, target.name)
+        _write_text_files(tmp, stamps, traj, intrinsics, info)
+        if target.is_dir():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -398,17 +408,27 @@ def _render_frames(
             job.result()
 
 
-def _write_lists(folder: Path, stamps: list[str], source: str) -> None:
+def _write_text_files(
+    folder: Path, stamps: list[str], traj: Trajectory, k: Intrinsics, info: dict[str, Any]
+) -> None:
+    """rgb.txt, depth.txt, groundtruth.txt, calibration.txt and synthetic.json."""
     for name, what, sub in (
         ("rgb.txt", "color images", "rgb"),
         ("depth.txt", "depth maps", "depth"),
     ):
-        with atomic_open(folder / name) as handle:
-            handle.write(
-                f"# {what}\n# file: 'mgslam synthetic, path {source}'\n# timestamp filename\n"
-            )
+        with open(folder / name, "w") as handle:
+            handle.write(f"# {what}\n# file: 'mgslam synthetic, path {info['path']}'\n")
+            handle.write("# timestamp filename\n")
             for stamp in stamps:
                 handle.write(f"{stamp} {sub}/{stamp}.png\n")
+    with open(folder / "calibration.txt", "w") as handle:
+        handle.write(f"{k.fx:.6f} {k.fy:.6f} {k.cx:.6f} {k.cy:.6f}\n")
+    write_tum(folder / "groundtruth.txt", traj)
+    write_json(folder / "synthetic.json", info)
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in _FILES:  # atomic writes make private files; these are an ordinary dataset
+        os.chmod(folder / name, 0o666 & ~umask)
 
 
 # ----------------------------------------------------------------------------- the cache

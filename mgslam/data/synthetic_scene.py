@@ -3,9 +3,12 @@
 The room spans x in [-4, 4], y in [-3, 3] and z in [0, 3] metres (z up, floor at z = 0).
 Furniture stands along the walls (no deeper than ``WALL_ZONE`` from them, corners left free)
 and on a small island around the room centre; camera paths run in the free ring between.
-Every surface carries a procedural texture evaluated at the 3D hit point: a per-material mix
-of value noise, one pattern (stripes, tiles, bricks, spots, marble or planks) and multi-octave
-detail, each octave faded out where the pixel footprint would alias it. Shading is Lambertian
+Every surface carries a procedural texture evaluated at the 3D hit point (in the plane across
+the dominant axis of its face normal): a per-material mix of two colours by smooth noise, one
+pattern (stripes, tiles, bricks, spots, marble or planks) and five octaves of detail noise,
+each octave and pattern faded to its mean where the pixel footprint would alias it. The noise
+is a periodic cubic B-spline through a 256 x 256 random lattice, tabulated once per scene and
+looked up with cv2.remap (fast: a 640x480 frame takes about 0.15 s). Shading is Lambertian
 (three directional lights plus ambient, no shadows), so a surface point has the same colour
 from every view: the renders are photometrically consistent with their depth and poses.
 """
@@ -53,7 +56,6 @@ class Pattern(IntEnum):
     PLANKS = 6
 
 
-_PLANAR = (Pattern.TILES, Pattern.BRICKS, Pattern.PLANKS)  # need flat faces
 _SOLID = (Pattern.PLAIN, Pattern.STRIPES, Pattern.SPOTS, Pattern.MARBLE)  # fine on curved ones
 _PERIOD = {
     Pattern.PLAIN: (0.1, 0.2),
@@ -194,13 +196,15 @@ class _Builder:
                 "period": rng.uniform(lo, hi),
                 "direction": direction / np.linalg.norm(direction),
                 "strength": rng.uniform(0.85, 1.0) if vivid else rng.uniform(0.6, 0.95),
-                "detail_amp": rng.uniform(0.6, 0.9),
+                "detail_amp": rng.uniform(0.75, 1.05),
                 "detail_cell": rng.uniform(0.012, 0.022),
             }
         )
         return len(self.mats) - 1
 
     def materials(self) -> Materials:
+        """The materials so far as arrays."""
+
         def col(key: str, dtype: type = np.float32) -> np.ndarray:
             return np.asarray([m[key] for m in self.mats], dtype=dtype)
 
@@ -222,6 +226,7 @@ class _Builder:
     def _add(
         self, vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray, mat: int
     ) -> None:
+        """Append a mesh: vertices, triangles, per-corner normals (T, 3, 3), material."""
         self.vertices.append(np.asarray(vertices, dtype=np.float64))
         self.triangles.append(np.asarray(triangles, dtype=np.int64) + self.count)
         self.normals.append(np.asarray(normals, dtype=np.float64))
@@ -229,6 +234,7 @@ class _Builder:
         self.count += len(vertices)
 
     def _obstacle(self, lo: np.ndarray, hi: np.ndarray, name: str | None) -> None:
+        """Record the bounds as an obstacle named ``name`` (none where None)."""
         if name is not None:
             self.obstacles.append(np.stack([lo, hi]).astype(np.float64))
             self.obstacle_names.append(name)
@@ -278,6 +284,7 @@ class _Builder:
         self._add(corners, t, np.repeat(face[:, None, :], 3, axis=1), mat)
 
     def build(self, seed: int, lattice: np.ndarray, noise: np.ndarray) -> SyntheticScene:
+        """The finished scene: one merged mesh in an open3d ray caster."""
         vertices = np.concatenate(self.vertices)
         triangles = np.concatenate(self.triangles)
         normals = np.concatenate(self.normals)
@@ -304,6 +311,7 @@ class _Builder:
 
 
 def _face_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Unit normals (T, 3) of the triangles."""
     c = vertices[triangles]
     n = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -320,6 +328,7 @@ class _Wall:
     length: float
 
     def bounds(self, s0: float, s1: float, d0: float, d1: float, z0: float, z1: float) -> tuple:
+        """World bounds (lo, hi) of a box given in wall coordinates."""
         a = self.origin + s0 * self.along + d0 * self.inward
         b = self.origin + s1 * self.along + d1 * self.inward
         lo = np.array([min(a[0], b[0]), min(a[1], b[1]), z0])
@@ -327,10 +336,12 @@ class _Wall:
         return lo, hi
 
     def point(self, s: float, d: float) -> np.ndarray:
+        """World (x, y) of wall coordinates (s, d)."""
         return self.origin + s * self.along + d * self.inward
 
 
 def _walls() -> list[_Wall]:
+    """The four walls, counter-clockwise from the south (y = -3) one."""
     x0, y0 = ROOM_MIN[:2]
     x1, y1 = ROOM_MAX[:2]
     lx, ly = x1 - x0, y1 - y0
@@ -365,6 +376,7 @@ def _room_shell(b: _Builder) -> None:
 
 
 def _bookshelf(b: _Builder, wall: _Wall, s0: float, width: float, books: list[int]) -> float:
+    """An open bookshelf of boards filled with books; returns its height."""
     rng = b.rng
     height = float(rng.uniform(1.6, 2.1))
     depth = float(rng.uniform(0.3, 0.4))
@@ -398,6 +410,7 @@ def _bookshelf(b: _Builder, wall: _Wall, s0: float, width: float, books: list[in
 
 
 def _cabinet(b: _Builder, wall: _Wall, s0: float, width: float, tall: bool) -> float:
+    """A cabinet (with a thing on top) or a tall wardrobe; returns its top height."""
     rng = b.rng
     height = float(rng.uniform(1.8, 2.2) if tall else rng.uniform(0.7, 1.1))
     depth = float(rng.uniform(0.4, 0.5))
@@ -434,6 +447,7 @@ def _cabinet(b: _Builder, wall: _Wall, s0: float, width: float, tall: bool) -> f
 
 
 def _desk(b: _Builder, wall: _Wall, s0: float, width: float) -> float:
+    """A desk on four legs with a screen on it; returns the screen top height."""
     rng = b.rng
     depth, height = 0.52, float(rng.uniform(0.72, 0.78))
     s1 = s0 + width
@@ -458,6 +472,7 @@ def _desk(b: _Builder, wall: _Wall, s0: float, width: float) -> float:
 
 
 def _plant(b: _Builder, wall: _Wall, s0: float, width: float) -> float:
+    """A pot with a round plant in it; returns its top height."""
     rng = b.rng
     r_pot, h_pot = float(rng.uniform(0.13, 0.18)), float(rng.uniform(0.3, 0.45))
     r_leaf = float(min(rng.uniform(0.22, 0.27), 0.5 * width))
@@ -598,6 +613,7 @@ def _island(b: _Builder) -> None:
 
 
 def _ceiling_panels(b: _Builder) -> None:
+    """Two flat light panels just under the ceiling."""
     rng = b.rng
     mat = b.material(Pattern.PLAIN, light=True)
     for x in (-2.0, 2.0):
@@ -700,10 +716,13 @@ def render_view(
 def _render(
     scene: SyntheticScene, pose: np.ndarray, intrinsics: Intrinsics, colour: bool
 ) -> tuple[np.ndarray, np.ndarray]:
+    """Cast one ray per pixel of ``intrinsics``; shade the hits where ``colour``."""
     h, w = intrinsics.height, intrinsics.width
     rot = pose[:3, :3].astype(np.float32)
     origin = pose[:3, 3].astype(np.float32)
-    dirs = camera_rays(intrinsics) @ rot.T
+    cam = camera_rays(intrinsics)
+    # rotate without BLAS: its worker threads spin against open3d's and slow both down
+    dirs = cam[:, 0:1] * rot[:, 0] + cam[:, 1:2] * rot[:, 1] + cam[:, 2:3] * rot[:, 2]
     rays = np.empty((len(dirs), 6), dtype=np.float32)
     rays[:, :3] = origin
     rays[:, 3:] = dirs
@@ -759,7 +778,7 @@ def _shade(
     facing = -np.sign(dn)  # turn the normal towards the camera
     light = np.full(len(t), _AMBIENT, dtype=np.float32)
     for direction, gain in zip(_LIGHTS.astype(np.float32), _LIGHT_GAIN, strict=True):
-        lam = n @ direction
+        lam = n[:, 0] * direction[0] + n[:, 1] * direction[1] + n[:, 2] * direction[2]
         lam *= facing
         np.maximum(lam, 0.0, out=lam)
         lam *= gain
@@ -799,6 +818,7 @@ def _fade(scale: np.ndarray, footprint: np.ndarray, start: float, full: float) -
 
 
 def _smoothstep(a: float, b: float, x: np.ndarray) -> np.ndarray:
+    """Hermite step from 0 at ``a`` to 1 at ``b``."""
     t = np.clip((x - a) / (b - a), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
@@ -829,6 +849,7 @@ class _Hits:
         return np.take(self.params[name], self.mat)
 
     def subset(self, sel: np.ndarray) -> _Hits:
+        """The points ``sel`` only."""
         fields = (self.x, self.y, self.z, self.s, self.t, self.footprint, self.mat, self.axis)
         offsets = (self.ou, self.ov, self.ow)
         return _Hits(*(f[sel] for f in fields), *(o[sel] for o in offsets), self.params)
@@ -910,6 +931,7 @@ PatternResult = tuple[np.ndarray, np.ndarray]  # pattern weight in [0, 1], brigh
 
 
 def _stripes(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """Soft stripes along the material direction, their phase warped by noise."""
     period = h.get("period")
     inv = 1.0 / (2.5 * period)
     warp = _lookup(scene.noise, h.s * inv + h.ov, h.t * inv + h.ow)
@@ -920,6 +942,7 @@ def _stripes(h: _Hits, scene: SyntheticScene) -> PatternResult:
 
 
 def _tiles(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """A checkerboard of tiles, each with its own brightness."""
     period = h.get("period")
     su, tv = h.s / period + h.ou, h.t / period + h.ov
     i, j = np.floor(su), np.floor(tv)
@@ -932,6 +955,7 @@ def _tiles(h: _Hits, scene: SyntheticScene) -> PatternResult:
 
 
 def _bricks(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """Staggered bricks of random brightness with mortar lines (the pattern colour)."""
     period = h.get("period")
     fp = h.footprint
     tv = h.t / period + h.ov
@@ -948,6 +972,7 @@ def _bricks(h: _Hits, scene: SyntheticScene) -> PatternResult:
 
 
 def _spots(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """Blobs where the noise is high."""
     period = h.get("period")
     inv = 1.0 / period
     n = _lookup(scene.noise, h.s * inv + h.ow, h.t * inv + h.ou)
@@ -958,6 +983,7 @@ def _spots(h: _Hits, scene: SyntheticScene) -> PatternResult:
 
 
 def _marble(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """Thin veins along a noise-warped direction."""
     period = h.get("period")
     inv = 1.0 / period
     n1 = _lookup(scene.noise, h.s * inv + h.ov, h.t * inv + h.ou)
@@ -970,6 +996,7 @@ def _marble(h: _Hits, scene: SyntheticScene) -> PatternResult:
 
 
 def _planks(h: _Hits, scene: SyntheticScene) -> PatternResult:
+    """Floor boards: staggered planks with wood grain and dark seams."""
     period = h.get("period")
     fp = h.footprint
     tv = h.t / period + h.ov

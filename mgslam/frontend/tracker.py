@@ -142,8 +142,8 @@ class Tracker:
             if len(self._init_buffer) > 4 * cfg["init_frames"]:
                 self._restart_initialization(frame, grey)  # still camera: slide the buffer
             return
-        if not self._two_view_init(good):
-            self._restart_initialization(frame, grey)
+        if not self._two_view_init(good) and len(self._init_buffer) > 4 * cfg["init_frames"]:
+            self._restart_initialization(frame, grey)  # no geometry yet: keep waiting
 
     def _restart_initialization(self, frame: Frame, grey: np.ndarray) -> None:
         """Start over from ``frame``; the buffered frames before it get no pose."""
