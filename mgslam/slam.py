@@ -132,7 +132,9 @@ def run_slam(
         "initialized": tracker.initialized,
         "frames_with_pose": len(trajectory),
         "keyframes": len(keyframes),
-        "lost_frames": tracker.stats.lost,
+        "lost_frames": tracker.stats.lost
+        if tracker.initialized
+        else sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records}),
         "interrupted": interrupted,
         "variables": backend.num_variables(),
         "factors": backend.num_factors(),

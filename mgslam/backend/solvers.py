@@ -107,7 +107,7 @@ class GraphBackend:
         raise NotImplementedError
 
     def num_factors(self) -> int:
-        return sum(len(b.factors) for b in self.registry.batches())
+        return self.registry.num_factors()
 
     def num_variables(self) -> int:
         return self.estimate.size()

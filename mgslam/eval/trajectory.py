@@ -9,7 +9,7 @@ import numpy as np
 
 from mgslam.atomic import atomic_open
 from mgslam.errors import MgslamError
-from mgslam.geometry import invert_pose, quat_to_rot, rot_to_quat
+from mgslam.geometry import quat_to_rot, rot_to_quat
 
 
 @dataclass
@@ -229,8 +229,3 @@ def read_trajectory(path: str | Path) -> Trajectory:
     except ValueError:
         nanoseconds = False
     return read_euroc_cam_txt(path) if nanoseconds else read_tum(path)
-
-
-def relative_poses(poses: np.ndarray) -> np.ndarray:
-    """T_{i}^{-1} T_{i+1} for consecutive poses."""
-    return np.einsum("nij,njk->nik", invert_pose(poses[:-1]), poses[1:])
