@@ -55,8 +55,9 @@ def loop_frames() -> FrameList:
     return FrameList(frames, path)
 
 
-def _config(backend: str):
-    return load_config("synthetic", overrides=[{"backend": {"kind": backend}}])
+def _config(backend: str, relinearize_skip: int = 10):
+    backend_section = {"kind": backend, "relinearize_skip": relinearize_skip}
+    return load_config("synthetic", overrides=[{"backend": backend_section}])
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +95,8 @@ def test_run_folder_contents(isam2_run) -> None:
 def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path) -> None:
     short = FrameList(loop_frames.frames[:20], loop_frames.gt)
     batch = run_slam(short, _config("batch"), tmp_path / "batch", progress=False)
-    isam = run_slam(short, _config("isam2"), tmp_path / "isam", progress=False)
+    # the oracle comparison relinearizes at every update, so both solvers converge on the graph
+    isam = run_slam(short, _config("isam2", 1), tmp_path / "isam", progress=False)
     a = ate(loop_frames.gt, batch.trajectory, "sim3", 0.01).rmse
     b = ate(loop_frames.gt, isam.trajectory, "sim3", 0.01).rmse
     path = loop_frames.gt.subset(np.arange(20)).path_length()
