@@ -98,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
     from mgslam.slam import run_slam
 
     if args.path is None:
-        path = default_sequence()
+        path = None  # rendered below, once the config is known to be valid
         kind = "tum"
         preset = "synthetic"
     else:
@@ -124,6 +124,8 @@ def main(args: argparse.Namespace) -> int:
     overrides.append({k: v for k, v in cli.items() if v})
     config = load_config(preset, args.config, [*args.overrides, *overrides])
     data = config["data"]
+    if path is None:
+        path = default_sequence()
     reader = open_sequence(
         path, kind=kind, width=data["width"], height=data["height"], calib=args.calib, gt=args.gt
     )
