@@ -74,40 +74,22 @@ def check_size(width: int, height: int) -> None:
         raise MgslamError(f"output size {width}x{height} must be positive")
 
 
-class ImageListReader(SequenceReader):
-    """Frames from a list of image files; images are read only when iterated.
+def check_rate(rate: float) -> None:
+    """A frame rate must be positive."""
+    if rate <= 0:
+        raise MgslamError(f"frame rate must be positive, got {rate}")
 
-    Subclasses parse their layout and call ``_setup``.
-    """
+
+class DecodedReader(SequenceReader):
+    """State shared by readers that decode frames: pre-processing, timestamps, ground truth."""
 
     def __init__(self, root: str | Path, width: int = 640, height: int = 480):
         check_size(width, height)
         super().__init__(root, width, height)
-        self._paths: list[Path] = []
         self._stamps = np.zeros(0)
         self._gt_poses: list[np.ndarray | None] = []
         self._gt: Trajectory | None = None
         self._pre: ImagePreprocessor | None = None
-
-    def _setup(
-        self,
-        paths: Sequence[Path],
-        stamps: np.ndarray,
-        raw: Intrinsics,
-        gt_poses: Sequence[np.ndarray | None] | None = None,
-        ground_truth: Trajectory | None = None,
-    ) -> None:
-        if not paths:
-            raise MgslamError("no frames in sequence", self.root)
-        self._paths = list(paths)
-        self._stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
-        if len(self._stamps) != len(self._paths):
-            raise ValueError("paths and timestamps differ in length")
-        if gt_poses is None:
-            gt_poses = associate(self._stamps, ground_truth)
-        self._gt_poses = list(gt_poses)
-        self._gt = ground_truth
-        self._pre = ImagePreprocessor(raw, self.width, self.height)
 
     @property
     def raw_intrinsics(self) -> Intrinsics:
@@ -130,6 +112,53 @@ class ImageListReader(SequenceReader):
         """Per-frame ground-truth camera-to-world poses (None where there is none)."""
         return [None if p is None else p.copy() for p in self._gt_poses]
 
+    def ground_truth(self) -> Trajectory | None:
+        return self._gt
+
+    def _frame(self, index: int, rgb: np.ndarray, source: Path) -> Frame:
+        """Frame ``index`` from its decoded RGB image, pre-processed."""
+        assert self._pre is not None
+        gt = self._gt_poses[index]
+        return Frame(
+            index=index,
+            timestamp=float(self._stamps[index]),
+            image=self._pre(rgb, source),
+            intrinsics=self.intrinsics,
+            gt_pose=None if gt is None else gt.copy(),
+            path=str(source),
+        )
+
+
+class ImageListReader(DecodedReader):
+    """Frames from a list of image files; images are read only when iterated.
+
+    Subclasses parse their layout and call ``_setup``.
+    """
+
+    def __init__(self, root: str | Path, width: int = 640, height: int = 480):
+        super().__init__(root, width, height)
+        self._paths: list[Path] = []
+
+    def _setup(
+        self,
+        paths: Sequence[Path],
+        stamps: np.ndarray,
+        raw: Intrinsics,
+        gt_poses: Sequence[np.ndarray | None] | None = None,
+        ground_truth: Trajectory | None = None,
+    ) -> None:
+        if not paths:
+            raise MgslamError("no frames in sequence", self.root)
+        self._paths = list(paths)
+        self._stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        if len(self._stamps) != len(self._paths):
+            raise ValueError("paths and timestamps differ in length")
+        if gt_poses is None:
+            gt_poses = associate(self._stamps, ground_truth)
+        self._gt_poses = list(gt_poses)
+        self._gt = ground_truth
+        self._pre = ImagePreprocessor(raw, self.width, self.height)
+
     @property
     def paths(self) -> list[Path]:
         return list(self._paths)
@@ -138,21 +167,8 @@ class ImageListReader(SequenceReader):
         return len(self._paths)
 
     def __iter__(self) -> Iterator[Frame]:
-        assert self._pre is not None
         for index, path in enumerate(self._paths):
-            image = self._pre(load_rgb(path), path)
-            gt = self._gt_poses[index]
-            yield Frame(
-                index=index,
-                timestamp=float(self._stamps[index]),
-                image=image,
-                intrinsics=self.intrinsics,
-                gt_pose=None if gt is None else gt.copy(),
-                path=str(path),
-            )
-
-    def ground_truth(self) -> Trajectory | None:
-        return self._gt
+            yield self._frame(index, load_rgb(path), path)
 
 
 def _numeric_stems(paths: Sequence[Path]) -> np.ndarray | None:
@@ -216,8 +232,7 @@ class ImageFolderReader(ImageListReader):
         super().__init__(root, width, height)
         if not self.root.is_dir():
             raise MgslamError("no such folder", self.root)
-        if rate <= 0:
-            raise MgslamError(f"frame rate must be positive, got {rate}")
+        check_rate(rate)
         paths = sort_frames(
             [p for p in self.root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
         )
@@ -234,7 +249,7 @@ class ImageFolderReader(ImageListReader):
         self._setup(paths, stamps, raw, ground_truth=load_gt(gt))
 
 
-class VideoReader(SequenceReader):
+class VideoReader(DecodedReader):
     """A video file read with OpenCV; timestamps are frame index / fps (30 Hz if unknown)."""
 
     kind = "video"
@@ -248,7 +263,6 @@ class VideoReader(SequenceReader):
         gt: str | Path | None = None,
         rate: float | None = None,
     ):
-        check_size(width, height)
         super().__init__(path, width, height)
         if not self.root.is_file():
             raise MgslamError("no such video file", self.root)
@@ -284,22 +298,6 @@ class VideoReader(SequenceReader):
     def name(self) -> str:
         return self.root.stem or "video"
 
-    @property
-    def raw_intrinsics(self) -> Intrinsics:
-        return self._pre.raw
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self._pre.output
-
-    @property
-    def timestamps(self) -> np.ndarray:
-        return self._stamps.copy()
-
-    @property
-    def gt_poses(self) -> list[np.ndarray | None]:
-        return [None if p is None else p.copy() for p in self._gt_poses]
-
     def __len__(self) -> int:
         return self._count
 
@@ -319,17 +317,6 @@ class VideoReader(SequenceReader):
                     rgb = np.repeat(bgr[:, :, None], 3, axis=2)
                 else:
                     rgb = np.ascontiguousarray(bgr[:, :, 2::-1])
-                gt = self._gt_poses[index]
-                yield Frame(
-                    index=index,
-                    timestamp=float(self._stamps[index]),
-                    image=self._pre(rgb, self.root),
-                    intrinsics=self.intrinsics,
-                    gt_pose=None if gt is None else gt.copy(),
-                    path=str(self.root),
-                )
+                yield self._frame(index, rgb, self.root)
         finally:
             capture.release()
-
-    def ground_truth(self) -> Trajectory | None:
-        return self._gt

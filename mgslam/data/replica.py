@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from mgslam.camera import Intrinsics
-from mgslam.data.folder import ImageListReader, calib_intrinsics, image_size, load_gt, natural_key
+from mgslam.data.folder import (
+    ImageListReader,
+    calib_intrinsics,
+    check_rate,
+    image_size,
+    load_gt,
+    natural_key,
+)
 from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory
 
@@ -61,8 +68,7 @@ class ReplicaReader(ImageListReader):
         rate: float = REPLICA_RATE,
     ):
         super().__init__(root, width, height)
-        if rate <= 0:
-            raise MgslamError(f"frame rate must be positive, got {rate}")
+        check_rate(rate)
         results = self.root / "results"
         if not results.is_dir():
             raise MgslamError("not a Replica (NICE-SLAM) sequence: no results/ folder", self.root)

@@ -12,6 +12,7 @@ from mgslam.data.folder import (
     IMAGE_EXTENSIONS,
     ImageListReader,
     calib_intrinsics,
+    check_rate,
     image_size,
     load_gt,
     sort_frames,
@@ -42,8 +43,7 @@ class ScannetReader(ImageListReader):
         rate: float = SCANNET_RATE,
     ):
         super().__init__(root, width, height)
-        if rate <= 0:
-            raise MgslamError(f"frame rate must be positive, got {rate}")
+        check_rate(rate)
         color = self.root / "color"
         if not color.is_dir():
             raise MgslamError("not a ScanNet export: no color/ folder", self.root)
