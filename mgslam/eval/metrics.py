@@ -49,20 +49,13 @@ class ErrorStats:
 
 
 @dataclass
-class AteResult:
+class AteResult(ErrorStats):
     """Translation ATE of the aligned estimate: statistics, alignment and per-pose errors.
 
     ``gt`` and ``est_aligned`` are the associated poses (same length as ``errors``);
     ``transform`` (rigid 4x4) and ``scale`` map the estimate onto the ground truth.
     """
 
-    rmse: float
-    mean: float
-    median: float
-    std: float
-    min: float
-    max: float
-    sse: float
     matched: int
     scale: float
     align: str
