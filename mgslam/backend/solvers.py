@@ -66,22 +66,22 @@ class GraphBackend:
             raise ValueError(f"variable {gtsam.DefaultKeyFormatter(key)} exists already")
         self._new_values.insert(key, value)
 
+    def _holder(self, key: int) -> gtsam.Values:
+        """The Values holding ``key``: not yet added to the solver, or its estimate."""
+        return self._new_values if self._new_values.exists(key) else self.estimate
+
     def pose(self, i: int) -> np.ndarray:
         key = X(i)
-        if self._new_values.exists(key):
-            return self._new_values.atPose3(key).matrix()
-        return self.estimate.atPose3(key).matrix()
+        return self._holder(key).atPose3(key).matrix()
 
     def poses(self, ids: Iterable[int]) -> np.ndarray:
-        return np.stack([self.pose(i) for i in ids]) if ids else np.zeros((0, 4, 4))
+        stacked = [self.pose(i) for i in ids]
+        return np.stack(stacked) if stacked else np.zeros((0, 4, 4))
 
     def depths(self, patch_ids: Iterable[int]) -> np.ndarray:
-        out = []
-        for k in patch_ids:
-            key = D(k)
-            values = self._new_values if self._new_values.exists(key) else self.estimate
-            out.append(values.atVector(key)[0])
-        return np.asarray(out, dtype=np.float64)
+        return np.asarray(
+            [self._holder(D(k)).atVector(D(k))[0] for k in patch_ids], dtype=np.float64
+        )
 
     # batches ----------------------------------------------------------------------------------
     def set_batch(

@@ -14,6 +14,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from mgslam.errors import MgslamError
+
 
 @dataclass
 class FlowResult:
@@ -134,8 +136,6 @@ def to_grey(image: np.ndarray) -> np.ndarray:
 
 def make_flow(config: Mapping) -> PatchFlow:
     """The patch flow named by ``config['kind']`` (the flow section of the config)."""
-    from mgslam.errors import MgslamError
-
     kind = config["kind"]
     if kind == "lk":
         return LKFlow(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from factors.reprojection import bearings
+
 
 def reproject(
     host_poses: np.ndarray,
@@ -18,9 +20,7 @@ def reproject(
     Returns the pixels and a mask of edges whose point lies in front of the target camera.
     """
     fx, fy, cx, cy = calib
-    rays = np.stack(
-        [(centres[:, 0] - cx) / fx, (centres[:, 1] - cy) / fy, np.ones(len(centres))], axis=1
-    )
+    rays = bearings(calib, centres)
     # point in target camera, up to the positive factor 1/d: R_tw (R_wh ray + t_wh d - t_wt d)
     r_th = np.einsum("eji,ejk->eik", target_poses[:, :3, :3], host_poses[:, :3, :3])
     t_th = np.einsum(

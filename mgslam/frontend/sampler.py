@@ -6,6 +6,8 @@ from typing import Protocol
 
 import numpy as np
 
+from mgslam.errors import MgslamError
+
 
 class PatchSampler(Protocol):
     """Chooses ``count`` patch centres (x, y) on an RGB image."""
@@ -43,6 +45,4 @@ class RandomSampler:
 def make_sampler(kind: str, border: int, seed: int) -> PatchSampler:
     if kind == "random":
         return RandomSampler(border=border, seed=seed)
-    from mgslam.errors import MgslamError
-
     raise MgslamError(f"sampler {kind!r} is not available (known: random; render needs the mapper)")

@@ -18,7 +18,7 @@ import numpy as np
 
 from factors.batches import BatchKind
 from factors.gauge import make_distance_factor
-from factors.reprojection import make_pair_factor
+from factors.reprojection import bearings, make_pair_factor
 from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
@@ -447,24 +447,21 @@ class Tracker:
             del self.images[frame]
 
     # helpers ----------------------------------------------------------------------------------
+    def _host_poses(self, ids: np.ndarray) -> np.ndarray:
+        """Camera-to-world poses (n, 4, 4) of the host frames of patches ``ids``."""
+        hosts, index = np.unique(self.graph.host[ids], return_inverse=True)
+        if len(hosts) == 0:
+            return np.zeros((0, 4, 4))
+        return self.backend.poses(hosts)[index.reshape(-1)]
+
     def _reproject(self, ids: np.ndarray, depth: np.ndarray, target_pose: np.ndarray):
-        hosts = self.graph.host[ids]
-        host_poses = (
-            np.stack([self.backend.pose(h) for h in hosts]) if len(ids) else np.zeros((0, 4, 4))
-        )
+        host_poses = self._host_poses(ids)
         targets = np.broadcast_to(target_pose, host_poses.shape)
         return reproject(host_poses, targets, self.graph.centre[ids], depth, self.calib)
 
     def _world_points(self, ids: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        fx, fy, cx, cy = self.calib
-        c = self.graph.centre[ids]
-        rays = np.stack([(c[:, 0] - cx) / fx, (c[:, 1] - cy) / fy, np.ones(len(c))], axis=1)
-        cam = rays / np.maximum(depth, 1e-6)[:, None]
-        poses = (
-            np.stack([self.backend.pose(h) for h in self.graph.host[ids]])
-            if len(ids)
-            else np.zeros((0, 4, 4))
-        )
+        cam = bearings(self.calib, self.graph.centre[ids]) / np.maximum(depth, 1e-6)[:, None]
+        poses = self._host_poses(ids)
         return np.einsum("nij,nj->ni", poses[:, :3, :3], cam) + poses[:, :3, 3]
 
     def _inside(self, pixels: np.ndarray, margin: float = 4.0) -> np.ndarray:
