@@ -118,9 +118,10 @@ def main(args: argparse.Namespace) -> int:
         },
         "run": {"seed": args.seed} if args.seed is not None else {},
     }
-    for value in (args.max_frames, args.stride):
-        if value is not None and value < (0 if value is args.max_frames else 1):
-            raise MgslamError(f"--max-frames/--stride must be positive, got {value}")
+    if args.max_frames is not None and args.max_frames < 0:
+        raise MgslamError(f"--max-frames must be 0 (all) or more, got {args.max_frames}")
+    if args.stride is not None and args.stride < 1:
+        raise MgslamError(f"--stride must be 1 or more, got {args.stride}")
     overrides.append({k: v for k, v in cli.items() if v})
     config = load_config(preset, args.config, [*args.overrides, *overrides])
     data = config["data"]
