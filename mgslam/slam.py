@@ -104,6 +104,8 @@ def run_slam(
         interrupted = True
     finally:
         bar.close()
+    if tracker.initialized:
+        tracker.finish()
     elapsed = time.perf_counter() - started
     if processed == 0:
         raise MgslamError("empty sequence: no frames to track", reader.root)

@@ -22,10 +22,10 @@ class EdgeSet:
     guesses: np.ndarray  # (n, 2) reprojections the flow started from
     targets: np.ndarray  # (n, 2) flow targets
     weights: np.ndarray  # (n,) confidences
+    name: str = ""  # its batch name; default e{host}-{target}
 
-    @property
-    def name(self) -> str:
-        return f"e{self.host}-{self.target}"
+    def __post_init__(self) -> None:
+        self.name = self.name or f"e{self.host}-{self.target}"
 
 
 @dataclass

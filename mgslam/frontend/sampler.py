@@ -10,9 +10,15 @@ from mgslam.errors import MgslamError
 
 
 class PatchSampler(Protocol):
-    """Chooses ``count`` patch centres (x, y) on an RGB image."""
+    """Chooses ``count`` patch centres (x, y) on an RGB image.
 
-    def sample(self, image: np.ndarray, count: int) -> np.ndarray: ...
+    ``pose`` is the frame's current camera-to-world estimate (None during initialization); a
+    render-guided sampler renders the map there.
+    """
+
+    def sample(
+        self, image: np.ndarray, count: int, pose: np.ndarray | None = None
+    ) -> np.ndarray: ...
 
 
 class RandomSampler:
@@ -27,7 +33,9 @@ class RandomSampler:
         self.oversample = max(1, oversample)
         self.rng = np.random.default_rng(seed)
 
-    def sample(self, image: np.ndarray, count: int) -> np.ndarray:
+    def sample(
+        self, image: np.ndarray, count: int, pose: np.ndarray | None = None
+    ) -> np.ndarray:
         h, w = image.shape[:2]
         b = self.border
         n = count * self.oversample

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import cv2
@@ -41,6 +41,24 @@ class FrameRecord:
     frame: int
     reference: int | None = None
     relative: np.ndarray | None = None
+    path: str | None = None
+
+
+@dataclass
+class Keyframe:
+    """A frame that passed the keyframe test, handed to the loop closer and the mapper.
+
+    Its pose and patch depths keep changing in the backend; ask the tracker for current values.
+    """
+
+    frame: int
+    timestamp: float
+    image: np.ndarray  # RGB uint8
+    patches: np.ndarray  # ids of the patches it hosts
+    path: str | None
+
+
+KeyframeListener = Callable[["Tracker", Keyframe], None]
 
 
 @dataclass
@@ -84,6 +102,9 @@ class Tracker:
         self._init_tracks: list[np.ndarray] = []
         self._init_conf: np.ndarray | None = None
         self._last_flow: dict[int, np.ndarray] = {}  # patch id -> position in the newest frame
+        self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
+        self._confirmed: set[int] = set()
+        self.keyframe_listeners: list[KeyframeListener] = []
         self.initialized = False
 
     # public -----------------------------------------------------------------------------------
@@ -94,6 +115,76 @@ class Tracker:
             self._initialize_step(frame, grey)
             return
         self._track(frame, grey)
+
+    def finish(self) -> None:
+        """End of the sequence: every frame still in the graph becomes a keyframe."""
+        self._confirm_keyframes(everything=True)
+
+    def keyframe_poses(self, frames: list[int] | None = None) -> dict[int, np.ndarray]:
+        """Current camera-to-world estimates of ``frames`` (default: every graph frame)."""
+        frames = list(self.graph.frames) if frames is None else frames
+        return dict(zip(frames, self.backend.poses(frames), strict=True))
+
+    def add_loop_edges(
+        self,
+        host: int,
+        target: int,
+        patch_ids: np.ndarray,
+        flow_targets: np.ndarray,
+        confidences: np.ndarray,
+    ) -> str:
+        """Add the loop batch of edges from ``host``'s patches into ``target``; returns its name.
+
+        The flow targets come from the loop verification (the frames are far apart in the graph,
+        so reprojections are no starting point). Call ``optimize_global`` once all are added.
+        """
+        patch_ids = np.asarray(patch_ids, dtype=np.int64)
+        keep = np.asarray(confidences) > MIN_CONFIDENCE
+        if keep.sum() < MIN_EDGES:
+            raise ValueError(f"a loop batch needs at least {MIN_EDGES} confident edges")
+        name = f"l{host}-{target}"
+        factor = make_pair_factor(
+            X(host),
+            X(target),
+            [D(k) for k in patch_ids[keep]],
+            self.calib,
+            self.graph.centre[patch_ids[keep]],
+            np.asarray(flow_targets)[keep],
+            np.asarray(confidences)[keep],
+            self.huber,
+        )
+        self.graph.edges[name] = EdgeSet(
+            host,
+            target,
+            patch_ids[keep],
+            np.asarray(flow_targets)[keep],
+            np.asarray(flow_targets)[keep],
+            np.asarray(confidences)[keep],
+            name=name,
+        )
+        self.backend.set_batch(name, BatchKind.LOOP, [factor], {"host": host, "target": target})
+        return name
+
+    def optimize_global(self, iterations: int = 3) -> None:
+        """Global optimization of the whole graph (after loop batches were added)."""
+        t = time.perf_counter()
+        self.backend.update(extra_iterations=iterations)
+        self.stats.timings["loop_optimization"] += time.perf_counter() - t
+
+    def _confirm_keyframes(self, everything: bool = False) -> None:
+        """Hand frames that can no longer be dropped to the keyframe listeners, oldest first."""
+        frames = self.graph.frames
+        settled = frames if everything else frames[: max(len(frames) - 4, 0)]
+        for f in settled:
+            if f in self._confirmed:
+                continue
+            self._confirmed.add(f)
+            record = next(r for r in reversed(self.records) if r.frame == f)
+            keyframe = Keyframe(
+                f, record.timestamp, self._rgb.pop(f), self.graph.patches_of(f), record.path
+            )
+            for listener in self.keyframe_listeners:
+                listener(self, keyframe)
 
     def trajectory(self) -> Trajectory:
         """Every processed frame's pose (keyframes from the backend, others relative to them)."""
@@ -119,7 +210,7 @@ class Tracker:
     # initialization ---------------------------------------------------------------------------
     def _initialize_step(self, frame: Frame, grey: np.ndarray) -> None:
         cfg = self.cfg
-        self.records.append(FrameRecord(frame.timestamp, frame.index))
+        self.records.append(FrameRecord(frame.timestamp, frame.index, path=frame.path))
         if not self._init_buffer:
             points = self.sampler.sample(frame.image, 4 * cfg["patches_per_frame"])
             self._init_buffer = [(frame, grey)]
@@ -201,6 +292,8 @@ class Tracker:
         first_grey = self._init_buffer[0][1]
         self.images[i0] = first_grey
         self.images[i1] = last_grey
+        self._rgb[i0] = first_frame.image
+        self._rgb[i1] = last_frame.image
         self.graph.frames = [i0, i1]
         ids0 = self.graph.add_patches(i0, centres0, self._colours(first_frame.image, centres0))
         self.backend.add_pose(i0, np.eye(4))
@@ -293,7 +386,8 @@ class Tracker:
             pose = predicted
         timings["pose"] += time.perf_counter() - t1
         self.images[n] = grey
-        self.records.append(FrameRecord(frame.timestamp, n))
+        self._rgb[n] = frame.image
+        self.records.append(FrameRecord(frame.timestamp, n, path=frame.path))
         self.graph.frames.append(n)
         self.backend.add_pose(n, pose)
         start_guess = {
@@ -322,11 +416,14 @@ class Tracker:
                 timings["backend"] += time.perf_counter() - t3
         self._manage_keyframes()
         self._freeze_old_batches()
+        self._confirm_keyframes()
 
     def _add_frame_patches(self, frame: Frame, n: int) -> None:
         """Sample the patches of frame ``n``; inverse depth starts at the recent median."""
         t = time.perf_counter()
-        centres = self.sampler.sample(frame.image, self.cfg["patches_per_frame"])
+        centres = self.sampler.sample(
+            frame.image, self.cfg["patches_per_frame"], pose=self.backend.pose(n)
+        )
         ids = self.graph.add_patches(n, centres, self._colours(frame.image, centres))
         recent = np.concatenate(
             [self.graph.patches_of(h) for h in self.graph.frames[-4:-1]] or [[]]
@@ -417,6 +514,7 @@ class Tracker:
         for edge_set in self.graph.remove_frame(k):
             self.backend.remove(edge_set.name)
         self.images.pop(k, None)
+        self._rgb.pop(k, None)
         anchor = gtsam.PriorFactorPose3(
             X(k), gtsam.Pose3(self.backend.pose(k)), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
         )
