@@ -3,6 +3,7 @@
 from factors.batches import BatchKind, BatchRegistry, FactorBatch
 from factors.reprojection import (
     MIN_DEPTH_RATIO,
+    PairEdges,
     bearings,
     calib_tuple,
     huber_weights,
@@ -14,6 +15,7 @@ from factors.reprojection import (
 __all__ = [
     "MIN_DEPTH_RATIO",
     "BatchKind",
+    "PairEdges",
     "BatchRegistry",
     "FactorBatch",
     "bearings",

@@ -77,6 +77,15 @@ class BatchRegistry:
         self._scheduled.append(batch)
         return batch
 
+    def relinearize(self, name: str, factors: Iterable[gtsam.NonlinearFactor]) -> FactorBatch:
+        """Schedule the swap of batch ``name``'s factors for the same measurements linearized
+        anew; unlike ``replace`` this is allowed for frozen batches too."""
+        batch = self._get(name)
+        self._unschedule(batch)
+        batch.factors = list(factors)
+        self._scheduled.append(batch)
+        return batch
+
     def freeze(self, name: str) -> FactorBatch:
         """Mark batch ``name`` frozen: it stays in the graph but can no longer be replaced."""
         batch = self._get(name)

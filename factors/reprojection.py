@@ -4,7 +4,7 @@ A patch hosted by frame ``i`` has pixel centre ``p = (u, v)`` and inverse depth 
 bearing ``b = [(u - cx) / fx, (v - cy) / fy, 1]`` the patch is the homogeneous point ``(b, d)`` in
 the host camera, and its image in frame ``j`` is ``q = R_ji b + t_ji d`` projected by the pinhole
 model. This stays finite as ``d -> 0`` (points at infinity). The error of one edge is
-``sqrt(w) * (proj(q) - target)``.
+``sqrt(w) * (proj(q) - target)``. A host frame's patch inverse depths form one vector variable.
 
 Poses are camera-to-world ``gtsam.Pose3`` values; Jacobians follow gtsam's tangent convention:
 right perturbation ``T * Expmap(xi)`` with ``xi = (omega, v)``. Inverse depths are 1-vectors.
@@ -176,94 +176,160 @@ def huber_weights(norms: np.ndarray, threshold: float) -> np.ndarray:
     return np.where(norms > threshold, threshold / np.maximum(norms, 1e-300), 1.0)
 
 
+class PairEdges:
+    """The n edges from host frame patches into one target frame, ready to linearize.
+
+    ``slots`` index the patches in the host's inverse-depth vector (one ``m``-vector variable per
+    host frame); ``weights`` are the flow confidences. The object keeps its own copies.
+    """
+
+    def __init__(
+        self,
+        calib: Calib,
+        slots: np.ndarray,
+        host_pixels: np.ndarray,
+        targets: np.ndarray,
+        weights: np.ndarray,
+        huber: float = 0.0,
+        min_depth: float = MIN_DEPTH_RATIO,
+    ):
+        self.fxy = calib_tuple(calib)
+        self.slots = np.array(slots, dtype=np.int64).ravel()
+        self.rays = bearings(self.fxy, host_pixels)
+        self.targets = np.array(targets, dtype=np.float64).reshape(-1, 2)
+        w = np.asarray(weights, dtype=np.float64).ravel()
+        n = len(self.slots)
+        if n == 0:
+            raise ValueError("a pair factor needs at least one edge")
+        if not (self.rays.shape[0] == self.targets.shape[0] == w.shape[0] == n):
+            raise ValueError(
+                f"inconsistent edge counts: {n} slots, {self.rays.shape[0]} pixels, "
+                f"{self.targets.shape[0]} targets, {w.shape[0]} weights"
+            )
+        if len(np.unique(self.slots)) != n or (self.slots < 0).any():
+            raise ValueError("depth slots must be unique and non-negative")
+        if not np.isfinite(self.rays).all() or not np.isfinite(self.targets).all():
+            raise ValueError("host pixels and targets must be finite")
+        if not np.isfinite(w).all() or (w < 0).any():
+            raise ValueError("weights must be finite and >= 0")
+        self.sqrt_w = np.sqrt(w)
+        self.huber = float(huber)
+        self.min_depth = float(min_depth)
+        self.neg_skew = -skew(self.rays)
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+    def whitened(
+        self, m_host: np.ndarray, m_target: np.ndarray, depths: np.ndarray, jacobians: bool
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+        """Weighted (and Huber-scaled) residuals (n, 2) and Jacobians (n, 2, 12), (n, 2)."""
+        if self.slots.max() >= len(depths):
+            raise ValueError(f"slot {self.slots.max()} outside a {len(depths)}-vector of depths")
+        res, jp, jd, _ = _project(
+            m_host,
+            m_target,
+            np.asarray(depths, dtype=np.float64)[self.slots],
+            self.fxy,
+            self.rays,
+            self.neg_skew if jacobians else None,
+            self.targets,
+            self.min_depth,
+        )
+        scale = self.sqrt_w
+        if self.huber > 0:
+            norms = scale * np.hypot(res[:, 0], res[:, 1])
+            scale = scale * np.sqrt(huber_weights(norms, self.huber))
+        res *= scale[:, None]
+        if jp is not None and jd is not None:
+            jp *= scale[:, None, None]
+            jd *= scale[:, None]
+        return res, jp, jd
+
+    def hessian(
+        self,
+        keys: tuple[int, int, int],
+        m_host: np.ndarray,
+        m_target: np.ndarray,
+        depths: np.ndarray,
+    ) -> gtsam.HessianFactor:
+        """The Gauss-Newton quadratic of these edges at the given estimate (a HessianFactor).
+
+        Equals the linearization of ``make_pair_factor``; built directly from the per-edge
+        Jacobians, so the dense 2n x (12 + m) Jacobian never exists.
+        """
+        res, jp, jd = self.whitened(m_host, m_target, depths, jacobians=True)
+        assert jp is not None and jd is not None
+        m = len(depths)
+        pose = np.einsum("nri,nrj->ij", jp, jp)
+        cross = np.zeros((12, m))
+        cross[:, self.slots] = np.einsum("nri,nr->in", jp, jd)
+        g_pose = -np.einsum("nri,nr->i", jp, res)
+        g_depth = np.zeros(m)
+        g_depth[self.slots] = -np.einsum("nr,nr->n", jd, res)
+        diag = np.zeros(m)
+        diag[self.slots] = np.einsum("nr,nr->n", jd, jd)
+        return gtsam.HessianFactor(
+            keys[0],
+            keys[1],
+            keys[2],
+            pose[:6, :6],
+            pose[:6, 6:],
+            cross[:6],
+            g_pose[:6],
+            pose[6:, 6:],
+            cross[6:],
+            g_pose[6:],
+            np.diag(diag),
+            g_depth,
+            float(np.sum(res * res)),
+        )
+
+
 def make_pair_factor(
     host_key: int,
     target_key: int,
-    depth_keys: Sequence[int],
-    calib: Calib,
-    host_pixels: np.ndarray,
-    targets: np.ndarray,
-    weights: np.ndarray,
-    huber: float = 0.0,
-    min_depth: float = MIN_DEPTH_RATIO,
+    depth_key: int,
+    edges: PairEdges,
 ) -> gtsam.CustomFactor:
-    """One factor for all n edges from host frame to target frame (error dimension 2n).
+    """One nonlinear factor for all n edges from host frame to target frame (error dim 2n).
 
-    Keys are ``[host_key, target_key, *depth_keys]`` (Pose3, Pose3, 1-vectors); the noise model
-    is unit and the weights ``w >= 0`` scale each edge's residual by ``sqrt(w)``. With
-    ``huber > 0`` every edge whose weighted residual norm ``r`` exceeds ``huber`` is further
-    scaled, residual and Jacobian, by ``sqrt(huber / r)`` (IRLS, weight frozen at the
-    linearization point), so it adds ``huber * r / 2`` instead of ``r**2 / 2`` to the error.
-    Edges that fail the ``min_depth`` test (see reprojection_residuals) contribute nothing.
-    The factor keeps its own copies of the measurements.
+    Keys are ``[host_key, target_key, depth_key]``: two Pose3 and the host's inverse-depth
+    m-vector, of which the edges use ``edges.slots``. The noise model is unit; each edge's
+    residual is scaled by ``sqrt(w)``. With ``huber > 0`` every edge whose weighted residual norm
+    ``r`` exceeds ``huber`` is further scaled, residual and Jacobian, by ``sqrt(huber / r)``
+    (IRLS, weight frozen at the linearization point), so it adds ``huber * r / 2`` instead of
+    ``r**2 / 2`` to the error. Edges that fail the ``min_depth`` test (see
+    reprojection_residuals) contribute nothing.
     """
-    host_key, target_key = int(host_key), int(target_key)
-    dkeys = [int(k) for k in depth_keys]
-    n = len(dkeys)
-    if host_key == target_key:
-        raise ValueError(f"host and target pose keys must differ (both {host_key})")
-    if n == 0:
-        raise ValueError("a pair factor needs at least one edge")
-    if len(set(dkeys)) != n or host_key in dkeys or target_key in dkeys:
-        raise ValueError("depth keys must be unique and distinct from the pose keys")
-    fxy = calib_tuple(calib)
-    rays = bearings(fxy, host_pixels)
-    tg = np.array(targets, dtype=np.float64).reshape(-1, 2)
-    sw = np.asarray(weights, dtype=np.float64).ravel()
-    if not (rays.shape[0] == tg.shape[0] == sw.shape[0] == n):
-        raise ValueError(
-            f"inconsistent edge counts: {n} depth keys, {rays.shape[0]} pixels, "
-            f"{tg.shape[0]} targets, {sw.shape[0]} weights"
-        )
-    if not np.isfinite(rays).all() or not np.isfinite(tg).all():
-        raise ValueError("host pixels and targets must be finite")
-    if not np.isfinite(sw).all() or (sw < 0).any():
-        raise ValueError("weights must be finite and >= 0")
-    sw = np.sqrt(sw)
-    huber = float(huber)
-    min_depth = float(min_depth)
-    neg_skew = -skew(rays)
-    # H block of depth m is 2n x 1, non-zero only in rows 2m, 2m+1. The views in depth_blocks
-    # are handed to gtsam, which copies them; depth_flat[depth_idx] are their non-zeros.
-    depth_buf = np.zeros((n, 2 * n, 1))
-    depth_blocks = list(depth_buf)
-    depth_flat = depth_buf.reshape(-1)
-    m = np.arange(n)
-    depth_idx = ((m * 2 * n + 2 * m)[:, None] + np.arange(2)).ravel()
+    host_key, target_key, depth_key = int(host_key), int(target_key), int(depth_key)
+    if len({host_key, target_key, depth_key}) != 3:
+        raise ValueError("host, target and depth keys must differ")
+    n = len(edges)
+    rows = np.arange(2 * n)
+    cols = np.repeat(edges.slots, 2)
 
     def error_fn(
         this: gtsam.CustomFactor,
         values: gtsam.Values,
         H: gtsam.JacobianVector | None,  # noqa: N803
     ) -> np.ndarray:
-        at_vector = values.atVector
-        d = np.fromiter((at_vector(k)[0] for k in dkeys), dtype=np.float64, count=n)
-        res, jp, jd, _ = _project(
+        depths = values.atVector(depth_key)
+        res, jp, jd = edges.whitened(
             values.atPose3(host_key).matrix(),
             values.atPose3(target_key).matrix(),
-            d,
-            fxy,
-            rays,
-            None if H is None else neg_skew,
-            tg,
-            min_depth,
+            depths,
+            jacobians=H is not None,
         )
-        scale = sw
-        if huber > 0:
-            scale = sw * np.sqrt(huber_weights(sw * np.hypot(res[:, 0], res[:, 1]), huber))
-        err = (res * scale[:, None]).reshape(-1)
-        if H is None:
-            return err
-        jp *= scale[:, None, None]
+        if H is None or jp is None or jd is None:
+            return res.reshape(-1)
         jp = jp.reshape(2 * n, 12)
-        depth_flat[depth_idx] = (jd * scale[:, None]).reshape(-1)
-        # Replacing the whole list is about twice as fast as n item assignments.
+        j_depth = np.zeros((2 * n, len(depths)))
+        j_depth[rows, cols] = jd.reshape(-1)
         H.clear()
-        H.append(jp[:, :6])
-        H.append(jp[:, 6:])
-        H.extend(depth_blocks)
-        return err
+        H.extend([jp[:, :6], jp[:, 6:], j_depth])
+        return res.reshape(-1)
 
     return gtsam.CustomFactor(
-        gtsam.noiseModel.Unit.Create(2 * n), [host_key, target_key, *dkeys], error_fn
+        gtsam.noiseModel.Unit.Create(2 * n), [host_key, target_key, depth_key], error_fn
     )

@@ -143,6 +143,14 @@ def test_freeze_blocks_replacement_and_remove_drops_the_batch() -> None:
     assert x_of(settle(isam), 1) == pytest.approx(1.0, abs=1e-6)
     assert not isam.getFactorsUnsafe().exists(loop_slots[0])
     check_slots(registry, isam)
+    # Relinearizing swaps a frozen batch's factors for an equivalent set; it stays frozen.
+    old_slots = list(registry["window"].indices)
+    registry.relinearize("window", [odo(0, 1, 1.0)])
+    assert registry.pending()[1] == old_slots
+    registry.update(isam)
+    assert registry["window"].kind is BatchKind.FROZEN
+    assert x_of(settle(isam), 1) == pytest.approx(1.0, abs=1e-6)
+    check_slots(registry, isam)
 
 
 def test_remove_of_a_pending_batch_never_reaches_isam() -> None:

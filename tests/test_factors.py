@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from factors import (
+    PairEdges,
     bearings,
     huber_weights,
     make_pair_factor,
@@ -79,24 +80,30 @@ def numeric_jacobians(
 
 
 def insert_values(
-    values: gtsam.Values, poses: dict[int, gtsam.Pose3], depths: dict[int, float]
+    values: gtsam.Values, poses: dict[int, gtsam.Pose3], depths: dict[int, np.ndarray]
 ) -> gtsam.Values:
+    """Poses X(i) and the inverse-depth vectors D(host)."""
     for i, pose in poses.items():
         values.insert(X(i), pose)
-    for k, d in depths.items():
-        values.insert(D(k), np.array([d]))
+    for host, d in depths.items():
+        values.insert(D(host), np.asarray(d, dtype=np.float64))
     return values
 
 
 def pair_values(t_host: gtsam.Pose3, t_target: gtsam.Pose3, depths: np.ndarray) -> gtsam.Values:
-    return insert_values(gtsam.Values(), {0: t_host, 1: t_target}, dict(enumerate(depths)))
+    return insert_values(gtsam.Values(), {0: t_host, 1: t_target}, {0: depths})
+
+
+def pair_edges(
+    pixels: np.ndarray, targets: np.ndarray, weights: np.ndarray, huber: float = 0.0
+) -> PairEdges:
+    return PairEdges(CALIB, np.arange(len(pixels)), pixels, targets, weights, huber=huber)
 
 
 def pair_factor(
     pixels: np.ndarray, targets: np.ndarray, weights: np.ndarray, huber: float = 0.0
 ) -> gtsam.CustomFactor:
-    keys = [D(k) for k in range(len(pixels))]
-    return make_pair_factor(X(0), X(1), keys, CALIB, pixels, targets, weights, huber=huber)
+    return make_pair_factor(X(0), X(1), D(0), pair_edges(pixels, targets, weights, huber))
 
 
 # -- reprojection_residuals -----------------------------------------------------------------
@@ -228,7 +235,7 @@ def numeric_factor_jacobian(
     cols = []
     for key in factor.keys():
         is_pose = gtsam.Symbol(key).chr() == ord("x")
-        for k in range(6 if is_pose else 1):
+        for k in range(6 if is_pose else len(values.atVector(key))):
             errs = []
             for sign in (1.0, -1.0):
                 shifted = gtsam.Values(values)
@@ -237,7 +244,9 @@ def numeric_factor_jacobian(
                     e[k] = sign * eps
                     shifted.update(key, values.atPose3(key).retract(e))
                 else:
-                    shifted.update(key, values.atVector(key) + sign * eps)
+                    v = values.atVector(key).copy()
+                    v[k] += sign * eps
+                    shifted.update(key, v)
                 errs.append(factor.whitenedError(shifted))
             cols.append((errs[0] - errs[1]) / (2 * eps))
     return np.stack(cols, axis=1)
@@ -251,7 +260,7 @@ def test_factor_linearization_matches_numeric(seed: int) -> None:
     weights = rng.uniform(0.0, 2.0, size=n)
     factor = pair_factor(pixels, targets, weights)
     values = pair_values(t_host, t_target, depths)
-    assert factor.dim() == 2 * n and list(factor.keys()) == [X(0), X(1)] + [D(k) for k in range(n)]
+    assert factor.dim() == 2 * n and list(factor.keys()) == [X(0), X(1), D(0)]
     lin = factor.linearize(values)
     a, b = lin.jacobian()
     assert a.shape == (2 * n, 12 + n)
@@ -331,21 +340,42 @@ def test_invalid_edges_contribute_nothing() -> None:
     assert np.all(a[2:] == 0.0) and np.any(a[:2] != 0.0)
 
 
-def test_make_pair_factor_rejects_bad_input() -> None:
+def test_pair_edges_and_factor_reject_bad_input() -> None:
     px = np.zeros((2, 2))
-    keys = [D(0), D(1)]
+    slots = np.arange(2)
+    edges = PairEdges(CALIB, slots, px, px, np.ones(2))
     with pytest.raises(ValueError, match="differ"):
-        make_pair_factor(X(0), X(0), keys, CALIB, px, px, np.ones(2))
+        make_pair_factor(X(0), X(0), D(0), edges)
     with pytest.raises(ValueError, match="unique"):
-        make_pair_factor(X(0), X(1), [D(0), D(0)], CALIB, px, px, np.ones(2))
+        PairEdges(CALIB, np.zeros(2), px, px, np.ones(2))
     with pytest.raises(ValueError, match="edge counts"):
-        make_pair_factor(X(0), X(1), keys, CALIB, px, px, np.ones(3))
+        PairEdges(CALIB, slots, px, px, np.ones(3))
     with pytest.raises(ValueError, match=">= 0"):
-        make_pair_factor(X(0), X(1), keys, CALIB, px, px, np.array([1.0, -1.0]))
+        PairEdges(CALIB, slots, px, px, np.array([1.0, -1.0]))
     with pytest.raises(ValueError, match="finite"):
-        make_pair_factor(X(0), X(1), keys, CALIB, px, np.full((2, 2), np.nan), np.ones(2))
+        PairEdges(CALIB, slots, px, np.full((2, 2), np.nan), np.ones(2))
     with pytest.raises(ValueError, match="at least one"):
-        make_pair_factor(X(0), X(1), [], CALIB, px[:0], px[:0], np.ones(0))
+        PairEdges(CALIB, slots[:0], px[:0], px[:0], np.ones(0))
+    with pytest.raises(ValueError, match="outside"):
+        edges.whitened(np.eye(4), np.eye(4), np.ones(1), jacobians=False)
+
+
+@pytest.mark.parametrize("huber", [0.0, 1.5])
+def test_hessian_equals_the_nonlinear_factors_linearization(huber: float) -> None:
+    rng = np.random.default_rng(15)
+    n, m = 9, 14
+    t_host, t_target, pixels, depths, targets = edge_set(rng, n)
+    slots = rng.permutation(m)[:n]  # a subset of the host's patches, in any order
+    vector = rng.uniform(0.2, 1.0, size=m)
+    vector[slots] = depths
+    edges = PairEdges(CALIB, slots, pixels, targets, rng.uniform(0.1, 2.0, n), huber=huber)
+    values = insert_values(gtsam.Values(), {0: t_host, 1: t_target}, {0: vector})
+    expected = gtsam.HessianFactor(make_pair_factor(X(0), X(1), D(0), edges).linearize(values))
+    got = edges.hessian((X(0), X(1), D(0)), t_host.matrix(), t_target.matrix(), vector)
+    scale = np.abs(expected.information()).max()
+    np.testing.assert_allclose(got.information(), expected.information(), atol=1e-9 * scale)
+    np.testing.assert_allclose(got.linearTerm(), expected.linearTerm(), atol=1e-9 * scale)
+    assert got.constantTerm() == pytest.approx(expected.constantTerm(), rel=1e-12)
 
 
 def test_factor_keeps_its_own_copy_of_the_measurements() -> None:
@@ -396,9 +426,9 @@ def scene_factors(
         exact = reprojection_residuals(poses[i], poses[j], depths, CALIB, pixels, zero)
         assert exact[4].all()
         weights = rng_weights(len(ks), seed=i * 10 + j)
-        graph.add(
-            make_pair_factor(X(i), X(j), [D(k) for k in ks], CALIB, pixels, exact[0], weights, 1.0)
-        )
+        slots = np.arange(len(ks))  # a host's patches in id order
+        edges = PairEdges(CALIB, slots, pixels, exact[0], weights, 1.0)
+        graph.add(make_pair_factor(X(i), X(j), D(i), edges))
     return graph
 
 
@@ -409,10 +439,12 @@ def rng_weights(n: int, seed: int) -> np.ndarray:
 def gauge_priors(poses: list[gtsam.Pose3], patches: dict) -> gtsam.NonlinearFactorGraph:
     graph = gtsam.NonlinearFactorGraph()
     graph.add(gtsam.PriorFactorPose3(X(0), poses[0], gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
-    host, _, d0 = patches[0]
-    assert host == 0
-    noise = gtsam.noiseModel.Isotropic.Sigma(1, 1e-6)
-    graph.add(gtsam.PriorFactorVector(D(0), np.array([d0]), noise))
+    host_depths = np.array([d for host, _, d in patches.values() if host == 0])
+    sigmas = np.full(len(host_depths), 1e6)
+    sigmas[0] = 1e-6  # the scale gauge: one inverse depth of frame 0
+    graph.add(
+        gtsam.PriorFactorVector(D(0), host_depths, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
+    )
     return graph
 
 
@@ -426,7 +458,9 @@ def perturbed_values(
         i: poses[i] if i == 0 else poses[i].retract(rng.normal(size=6) * 0.02) for i in frames
     }
     depth_init = {
-        k: d * (1.0 + 0.1 * rng.normal()) for k, (host, _, d) in patches.items() if host in frames
+        i: np.array([d for host, _, d in patches.values() if host == i])
+        * (1.0 + 0.1 * rng.normal(size=sum(1 for h, _, _ in patches.values() if h == i)))
+        for i in frames
     }
     return insert_values(gtsam.Values(), pose_init, depth_init)
 
@@ -440,8 +474,9 @@ def assert_recovers(
     for i, pose in enumerate(poses):
         delta = pose.localCoordinates(estimate.atPose3(X(i)))
         assert np.abs(delta).max() < tol, (i, delta)
-    for k, (_, _, d) in patches.items():
-        assert abs(estimate.atVector(D(k))[0] - d) < tol * d, k
+    for i in range(len(poses)):
+        truth = np.array([d for host, _, d in patches.values() if host == i])
+        np.testing.assert_array_less(np.abs(estimate.atVector(D(i)) - truth), tol * truth)
 
 
 def all_pairs(frames: list[int]) -> list[tuple[int, int]]:

@@ -1,7 +1,8 @@
-"""One factor graph of poses X(i) and patch inverse depths D(k), organised in factor batches.
+"""One factor graph of poses X(i) and per-frame patch inverse depths D(i), in factor batches.
 
 ``ISAM2Backend`` updates it incrementally (window batches replaced, frozen batches kept);
 ``BatchBackend`` solves the same graph from scratch with Levenberg-Marquardt (a reference).
+Edges enter as ``PairEdges`` measurements; each backend chooses the factor form it solves.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import gtsam
 import numpy as np
 
 from factors.batches import BatchKind, BatchRegistry
+from factors.reprojection import PairEdges, make_pair_factor
 from mgslam.errors import MgslamError
 
 
@@ -23,9 +25,9 @@ def X(i: int) -> int:  # noqa: N802 - GTSAM's symbol naming
     return gtsam.symbol("x", int(i))
 
 
-def D(k: int) -> int:  # noqa: N802
-    """Key of the inverse depth of patch ``k``."""
-    return gtsam.symbol("d", int(k))
+def D(i: int) -> int:  # noqa: N802
+    """Key of the inverse-depth vector of the patches hosted by frame ``i``."""
+    return gtsam.symbol("d", int(i))
 
 
 @dataclass
@@ -37,6 +39,17 @@ class UpdateStats:
     factors_removed: int
     relinearized: int = 0
     cliques: int = 0
+    batches_relinearized: int = 0
+
+
+@dataclass
+class EdgeBatch:
+    """A batch of reprojection edges and the estimate its factor was linearized at."""
+
+    host: int
+    target: int
+    edges: PairEdges
+    linear_point: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -52,14 +65,28 @@ class GraphBackend:
 
     def __post_init__(self) -> None:
         self._new_values = gtsam.Values()
+        self.edge_batches: dict[str, EdgeBatch] = {}
+        self._patch_host = np.zeros(0, dtype=np.int64)
+        self._patch_slot = np.zeros(0, dtype=np.int64)
 
     # variables --------------------------------------------------------------------------------
     def add_pose(self, i: int, pose: np.ndarray) -> None:
         self._insert(X(i), gtsam.Pose3(np.asarray(pose, dtype=np.float64)))
 
-    def add_depths(self, patch_ids: Iterable[int], inv_depths: Iterable[float]) -> None:
-        for k, d in zip(patch_ids, inv_depths, strict=True):
-            self._insert(D(k), np.array([float(d)]))
+    def add_depths(self, host: int, patch_ids: np.ndarray, inv_depths: np.ndarray) -> None:
+        """The inverse-depth vector of frame ``host``'s patches ``patch_ids`` (in slot order)."""
+        ids = np.asarray(patch_ids, dtype=np.int64)
+        values = np.asarray(inv_depths, dtype=np.float64).ravel()
+        if len(ids) != len(values) or len(ids) == 0:
+            raise ValueError(f"{len(ids)} patch ids for {len(values)} inverse depths")
+        self._insert(D(host), values.copy())
+        size = int(ids.max()) + 1
+        if size > len(self._patch_host):
+            grow = size - len(self._patch_host)
+            self._patch_host = np.concatenate([self._patch_host, np.full(grow, -1)])
+            self._patch_slot = np.concatenate([self._patch_slot, np.full(grow, -1)])
+        self._patch_host[ids] = host
+        self._patch_slot[ids] = np.arange(len(ids))
 
     def _insert(self, key: int, value: Any) -> None:
         if self.estimate.exists(key) or self._new_values.exists(key):
@@ -78,10 +105,26 @@ class GraphBackend:
         stacked = [self.pose(i) for i in ids]
         return np.stack(stacked) if stacked else np.zeros((0, 4, 4))
 
+    def host_depths(self, host: int) -> np.ndarray:
+        """The inverse-depth vector of frame ``host``'s patches."""
+        key = D(host)
+        return self._holder(key).atVector(key)
+
+    def slots(self, patch_ids: np.ndarray) -> np.ndarray:
+        """Positions of patches in their host's inverse-depth vector."""
+        return self._patch_slot[np.asarray(patch_ids, dtype=np.int64)]
+
     def depths(self, patch_ids: Iterable[int]) -> np.ndarray:
-        return np.asarray(
-            [self._holder(D(k)).atVector(D(k))[0] for k in patch_ids], dtype=np.float64
-        )
+        ids = np.asarray(list(patch_ids) if not isinstance(patch_ids, np.ndarray) else patch_ids)
+        ids = ids.astype(np.int64)
+        out = np.empty(len(ids))
+        if len(ids) == 0:
+            return out
+        hosts = self._patch_host[ids]
+        for host in np.unique(hosts):
+            sel = hosts == host
+            out[sel] = self.host_depths(int(host))[self._patch_slot[ids[sel]]]
+        return out
 
     # batches ----------------------------------------------------------------------------------
     def set_batch(
@@ -97,14 +140,30 @@ class GraphBackend:
         else:
             self.registry.add(name, kind, factors, meta=dict(meta or {}))
 
+    def set_edges(
+        self, name: str, kind: BatchKind, host: int, target: int, edges: PairEdges
+    ) -> None:
+        """Add or replace the batch ``name`` of reprojection edges from ``host`` into ``target``."""
+        batch = EdgeBatch(host, target, edges)
+        self.edge_batches[name] = batch
+        self.set_batch(name, kind, [self._edge_factor(batch)], {"host": host, "target": target})
+
+    def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
+        return make_pair_factor(X(batch.host), X(batch.target), D(batch.host), batch.edges)
+
     def freeze(self, name: str) -> None:
         self.registry.freeze(name)
 
     def remove(self, name: str) -> None:
         self.registry.remove(name)
+        self.edge_batches.pop(name, None)
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:
         raise NotImplementedError
+
+    def relinearize(self, kinds: Iterable[BatchKind] | None = None) -> int:
+        """Relinearize edge batches whose estimate moved (a no-op for nonlinear solvers)."""
+        return 0
 
     def num_factors(self) -> int:
         return self.registry.num_factors()
@@ -114,36 +173,98 @@ class GraphBackend:
 
 
 class ISAM2Backend(GraphBackend):
-    """Incremental smoothing: only variables that new or replaced factors touch are relinearized."""
+    """Incremental smoothing over linearized edge batches.
+
+    Each edge batch enters ISAM2 as the Gauss-Newton quadratic of its edges (a HessianFactor in
+    a LinearContainerFactor), computed with the vectorized analytic Jacobians; the dense
+    2n x (12 + m) Jacobian of the nonlinear pair factor never reaches ISAM2's elimination. A batch
+    is relinearized when the estimate of its host pose, target pose or depths has moved past the
+    relinearization thresholds since its linearization: window batches after every update, the
+    others when ``relinearize`` asks (after a loop closure). That is ISAM2's fluid
+    relinearization, done per batch in numpy instead of per factor through Python callbacks.
+    """
 
     def __post_init__(self) -> None:
         super().__post_init__()
         params = gtsam.ISAM2Params()
-        thresholds = gtsam.ISAM2ThresholdMap()
-        thresholds.insert(("x", np.full(6, self.relinearize_threshold)))
-        thresholds.insert(("d", np.array([self.depth_relinearize_threshold])))
-        params.setRelinearizeThreshold(thresholds)
+        # The reprojection factors are linear containers: ISAM2's own relinearization would only
+        # re-shift them. It still relinearizes the nonlinear priors past these thresholds.
+        params.setRelinearizeThreshold(0.1)
         params.relinearizeSkip = self.relinearize_skip
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
 
+    def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
+        keys = (X(batch.host), X(batch.target), D(batch.host))
+        point = (self.pose(batch.host), self.pose(batch.target), self.host_depths(batch.host))
+        batch.linear_point = point
+        values = gtsam.Values()
+        values.insert(keys[0], gtsam.Pose3(point[0]))
+        values.insert(keys[1], gtsam.Pose3(point[1]))
+        values.insert(keys[2], point[2])
+        return gtsam.LinearContainerFactor(batch.edges.hessian(keys, *point), values)
+
+    def _moved(self, batch: EdgeBatch) -> bool:
+        assert batch.linear_point is not None
+        m_host, m_target, depths = batch.linear_point
+        for old, i in ((m_host, batch.host), (m_target, batch.target)):
+            new = self.pose(i)
+            cos = np.clip((np.trace(old[:3, :3].T @ new[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+            if np.arccos(cos) > self.relinearize_threshold:
+                return True
+            if np.linalg.norm(old[:3, 3] - new[:3, 3]) > self.relinearize_threshold:
+                return True
+        change = np.abs(self.host_depths(batch.host) - depths)
+        return bool(change.max() > self.depth_relinearize_threshold)
+
+    def relinearize(self, kinds: Iterable[BatchKind] | None = None) -> int:
+        """Schedule the relinearization of moved edge batches of ``kinds`` (default: all)."""
+        wanted = None if kinds is None else {BatchKind(k) for k in kinds}
+        count = 0
+        for name, batch in self.edge_batches.items():
+            if wanted is not None and self.registry[name].kind not in wanted:
+                continue
+            if self.registry.is_pending(name) or not self._moved(batch):
+                continue
+            self.registry.relinearize(name, [self._edge_factor(batch)])
+            count += 1
+        return count
+
+    def freeze(self, name: str) -> None:
+        """Freeze a batch at a fresh linearization (frozen batches are rarely revisited)."""
+        batch = self.edge_batches.get(name)
+        if batch is not None and not self.registry.is_pending(name) and self._moved(batch):
+            self.registry.relinearize(name, [self._edge_factor(batch)])
+        super().freeze(name)
+
+    def _isam_update(self) -> gtsam.ISAM2Result:
+        new_factors, remove = self.registry.pending()
+        try:
+            result = self.isam.update(new_factors, self._new_values, remove)
+        except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
+            raise MgslamError(f"iSAM2 update failed: {exc}") from None
+        self.registry.commit(list(result.getNewFactorsIndices()))
+        self._new_values = gtsam.Values()
+        self.estimate = self.isam.calculateEstimate()
+        return result
+
     def update(self, extra_iterations: int = 0) -> UpdateStats:
         start = time.perf_counter()
         new_factors, remove = self.registry.pending()
-        added = new_factors.size()
-        try:
-            result = self.isam.update(new_factors, self._new_values, remove)
-            self.registry.commit(list(result.getNewFactorsIndices()))
-            relinearized = result.getVariablesRelinearized()
-            cliques = result.getCliques()
-            for _ in range(extra_iterations):
-                result = self.isam.update()
-                relinearized += result.getVariablesRelinearized()
-        except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
-            raise MgslamError(f"iSAM2 update failed: {exc}") from None
-        self._new_values = gtsam.Values()
-        self.estimate = self.isam.calculateEstimate()
-        stats = UpdateStats(time.perf_counter() - start, added, len(remove), relinearized, cliques)
+        added, removed = new_factors.size(), len(remove)
+        result = self._isam_update()
+        relinearized, cliques = result.getVariablesRelinearized(), result.getCliques()
+        batches = 0
+        for _ in range(extra_iterations):
+            count = self.relinearize([BatchKind.WINDOW, BatchKind.LOOP])
+            if count == 0:
+                break
+            batches += count
+            result = self._isam_update()
+            relinearized += result.getVariablesRelinearized()
+        stats = UpdateStats(
+            time.perf_counter() - start, added, removed, relinearized, cliques, batches
+        )
         self.history.append(stats)
         return stats
 

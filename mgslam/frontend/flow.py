@@ -144,7 +144,8 @@ def make_flow(config: Mapping) -> PatchFlow:
             fb_threshold=config["fb_threshold"],
             photo_threshold=config["photo_threshold"],
         )
-    raise MgslamError(
-        f"flow {kind!r} is not available yet: the learned patch network has its own issue "
-        "(use --flow lk)"
-    )
+    if kind in ("learned", "dpvo"):
+        from mgslam.frontend.patchnet import make_learned_flow
+
+        return make_learned_flow(kind, config)
+    raise MgslamError(f"flow {kind!r} is not available (known: lk, learned, dpvo)")

@@ -18,7 +18,7 @@ import numpy as np
 
 from factors.batches import BatchKind
 from factors.gauge import make_distance_factor
-from factors.reprojection import bearings, make_pair_factor
+from factors.reprojection import PairEdges, bearings
 from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
@@ -143,26 +143,15 @@ class Tracker:
         if keep.sum() < MIN_EDGES:
             raise ValueError(f"a loop batch needs at least {MIN_EDGES} confident edges")
         name = f"l{host}-{target}"
-        factor = make_pair_factor(
-            X(host),
-            X(target),
-            [D(k) for k in patch_ids[keep]],
-            self.calib,
-            self.graph.centre[patch_ids[keep]],
-            np.asarray(flow_targets)[keep],
-            np.asarray(confidences)[keep],
-            self.huber,
-        )
-        self.graph.edges[name] = EdgeSet(
-            host,
-            target,
+        ids, flow, conf = (
             patch_ids[keep],
             np.asarray(flow_targets)[keep],
-            np.asarray(flow_targets)[keep],
             np.asarray(confidences)[keep],
-            name=name,
         )
-        self.backend.set_batch(name, BatchKind.LOOP, [factor], {"host": host, "target": target})
+        self.graph.edges[name] = EdgeSet(host, target, ids, flow, flow, conf, name=name)
+        self.backend.set_edges(
+            name, BatchKind.LOOP, host, target, self._pair_edges(ids, flow, conf)
+        )
         return name
 
     def optimize_global(self, iterations: int = 3) -> None:
@@ -298,7 +287,7 @@ class Tracker:
         ids0 = self.graph.add_patches(i0, centres0, self._colours(first_frame.image, centres0))
         self.backend.add_pose(i0, np.eye(4))
         self.backend.add_pose(i1, pose1)
-        self.backend.add_depths(ids0, inv0)
+        self.backend.add_depths(i0, ids0, inv0)
         self._add_depth_priors(i0, ids0, inv0)
         prior = gtsam.PriorFactorPose3(
             X(i0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, self.pose_prior_sigma)
@@ -432,18 +421,14 @@ class Tracker:
         inv = np.median(self.backend.depths(recent)) if len(recent) else 1.0
         inv = float(inv) if np.isfinite(inv) and inv > 0 else 1.0
         values = np.full(len(ids), inv)
-        self.backend.add_depths(ids, values)
+        self.backend.add_depths(n, ids, values)
         self._add_depth_priors(n, ids, values)
         self.stats.timings["factors"] += time.perf_counter() - t
 
     def _add_depth_priors(self, frame: int, ids: np.ndarray, values: np.ndarray) -> None:
-        factors = [
-            gtsam.PriorFactorVector(
-                D(k), np.array([v]), gtsam.noiseModel.Isotropic.Sigma(1, self.depth_prior_rel * v)
-            )
-            for k, v in zip(ids, values, strict=True)
-        ]
-        self.backend.set_batch(f"p{frame}", BatchKind.PRIOR, factors, {"frame": frame})
+        noise = gtsam.noiseModel.Diagonal.Sigmas(self.depth_prior_rel * np.asarray(values))
+        prior = gtsam.PriorFactorVector(D(frame), np.asarray(values, dtype=np.float64), noise)
+        self.backend.set_batch(f"p{frame}", BatchKind.PRIOR, [prior], {"frame": frame})
 
     def _measure_edges(self, host: int, target: int, ids: np.ndarray, guesses: np.ndarray) -> None:
         """Run the patch flow on the edges ``ids`` -> ``target`` and (re)place their batch."""
@@ -467,18 +452,14 @@ class Tracker:
             host, target, ids[keep], guesses[keep], result.targets[keep], result.confidence[keep]
         )
         t = time.perf_counter()
-        factor = make_pair_factor(
-            X(host),
-            X(target),
-            [D(k) for k in edge_set.patches],
-            self.calib,
-            self.graph.centre[edge_set.patches],
-            edge_set.targets,
-            edge_set.weights,
-            self.huber,
-        )
         self.graph.edges[name] = edge_set
-        self.backend.set_batch(name, BatchKind.WINDOW, [factor], {"host": host, "target": target})
+        self.backend.set_edges(
+            name,
+            BatchKind.WINDOW,
+            host,
+            target,
+            self._pair_edges(edge_set.patches, edge_set.targets, edge_set.weights),
+        )
         self.stats.timings["factors"] += time.perf_counter() - t
 
     def _repredict(self, n: int, threshold: float = 1.5) -> bool:
@@ -545,6 +526,17 @@ class Tracker:
             del self.images[frame]
 
     # helpers ----------------------------------------------------------------------------------
+    def _pair_edges(self, ids: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> PairEdges:
+        """The measurements of edges from patches ``ids`` (one host) to their flow targets."""
+        return PairEdges(
+            self.calib,
+            self.backend.slots(ids),
+            self.graph.centre[ids],
+            targets,
+            weights,
+            self.huber,
+        )
+
     def _host_poses(self, ids: np.ndarray) -> np.ndarray:
         """Camera-to-world poses (n, 4, 4) of the host frames of patches ``ids``."""
         hosts, index = np.unique(self.graph.host[ids], return_inverse=True)
