@@ -18,6 +18,7 @@ frontend:
   init_frames: 8            # frames collected before initialization
   init_min_parallax: 8.0    # px median flow needed to initialize
   iterations: 2             # flow/optimization rounds per frame
+  coarse_patches: 288       # patches aligned frame to frame to locate each new frame (PnP)
   sampler: random           # random | render
   border: 8                 # px margin kept free of patch centres
 
@@ -41,12 +42,19 @@ backend:
 
 loop:
   enabled: true
+  descriptor: clip          # clip | tiny (weight-free 32x24 tiny-image; also the fallback)
   clip_model: ViT-B-32
-  clip_pretrained: laion2b_s34b_b79k
-  tau_sim: 0.9
-  tau_flow: 40.0
-  r_recent: 30
-  min_inliers: 30
+  clip_pretrained: laion2b_s34b_b79k   # open_clip tag or a local checkpoint file
+  tau_sim: 0.9              # cosine similarity of CLIP embeddings for a candidate
+  tau_sim_tiny: 0.6         # the same for the tiny-image descriptor
+  tau_flow: 40.0            # px (at 640 px width, scaled with it): median flow of a candidate
+  r_recent: 30              # keyframes just before the new one that are never candidates
+  min_inliers: 30           # essential-matrix RANSAC inliers (pycolmap) to accept a loop
+  max_error: 2.0            # px (at 640 px width): RANSAC / Sampson threshold
+  max_candidates: 3         # best candidates verified per keyframe
+  cooldown: 3               # keyframes after a verified loop that are not searched
+  batch_size: 8             # keyframes embedded together
+  iterations: 10            # extra iSAM2 iterations of the global optimization per loop
 
 mapping:
   enabled: true
@@ -54,9 +62,25 @@ mapping:
   iterations: 30
   final_iterations: 300
   ssim_weight: 0.2
-  scale_threshold: 0.05
+  scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
   scale_weight: 1.0
   prune_opacity: 0.005
+  # learning rates as SplaTAM's mapping; means relative to the median scene depth
+  # (SplaTAM's 1e-4 m at Replica's ~2.5 m)
+  lr_means: 4.0e-5
+  lr_quats: 0.001
+  lr_scales: 0.001
+  lr_opacity: 0.05
+  lr_colours: 0.0025
+  train_downscale: 2        # window training renders at 1/k resolution (CPU time)
+  final_downscale: 1        # final refinement resolution (1: full)
+  seed_stride: 4            # px grid of extra Gaussians where the map renders badly (0: patches only)
+  seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
+  seed_error: 0.1           # ... or the mean L1 colour error is above this
+  sampler_cells_x: 8        # render-guided sampling: grid cells across the image
+  sampler_cells_y: 6
+  sampler_radius: 8         # px suppressed around each chosen centre
+  sampler_downscale: 2      # the sampler renders at 1/k resolution
 
 run:
   seed: 0

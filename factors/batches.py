@@ -40,7 +40,8 @@ class BatchRegistry:
 
     def __init__(self) -> None:
         self._batches: dict[str, FactorBatch] = {}
-        self._scheduled: list[FactorBatch] = []  # batches whose factors await addition, in order
+        # batches whose factors await addition, in scheduling order (keyed by identity)
+        self._scheduled: dict[int, FactorBatch] = {}
         self._remove: list[int] = []  # committed slots awaiting removal
 
     # -- changes -------------------------------------------------------------------------------
@@ -57,7 +58,7 @@ class BatchRegistry:
             raise ValueError(f"factor batch {name!r} exists already")
         batch = FactorBatch(name, BatchKind(kind), list(factors), [], dict(meta or {}))
         self._batches[name] = batch
-        self._scheduled.append(batch)
+        self._scheduled[id(batch)] = batch
         return batch
 
     def replace(
@@ -74,7 +75,7 @@ class BatchRegistry:
         batch.factors = list(factors)
         if meta is not None:
             batch.meta = dict(meta)
-        self._scheduled.append(batch)
+        self._scheduled[id(batch)] = batch
         return batch
 
     def relinearize(self, name: str, factors: Iterable[gtsam.NonlinearFactor]) -> FactorBatch:
@@ -83,7 +84,7 @@ class BatchRegistry:
         batch = self._get(name)
         self._unschedule(batch)
         batch.factors = list(factors)
-        self._scheduled.append(batch)
+        self._scheduled[id(batch)] = batch
         return batch
 
     def freeze(self, name: str) -> FactorBatch:
@@ -104,7 +105,7 @@ class BatchRegistry:
     def pending(self) -> tuple[gtsam.NonlinearFactorGraph, list[int]]:
         """``(new_factors, remove_indices)`` for the next ``isam.update``."""
         graph = gtsam.NonlinearFactorGraph()
-        for batch in self._scheduled:
+        for batch in self._scheduled.values():
             for factor in batch.factors:
                 graph.add(factor)
         return graph, sorted(self._remove)
@@ -112,11 +113,11 @@ class BatchRegistry:
     def commit(self, new_factor_indices: Iterable[int]) -> None:
         """Record the slots of the factors from ``pending()``, in the order they were given."""
         slots = [int(i) for i in new_factor_indices]
-        expected = sum(len(b.factors) for b in self._scheduled)
+        expected = sum(len(b.factors) for b in self._scheduled.values())
         if len(slots) != expected:
             raise ValueError(f"commit got {len(slots)} factor indices, {expected} were pending")
         start = 0
-        for batch in self._scheduled:
+        for batch in self._scheduled.values():
             batch.indices = slots[start : start + len(batch.factors)]
             start += len(batch.factors)
         self._scheduled.clear()
@@ -135,12 +136,12 @@ class BatchRegistry:
     def is_pending(self, name: str) -> bool:
         """Whether batch ``name``'s current factors still await the next update."""
         batch = self._get(name)
-        return any(b is batch for b in self._scheduled)
+        return id(batch) in self._scheduled
 
     @property
     def has_pending(self) -> bool:
         """Whether any addition or removal awaits the next update."""
-        return bool(self._remove) or any(b.factors for b in self._scheduled)
+        return bool(self._remove) or any(b.factors for b in self._scheduled.values())
 
     # -- queries -------------------------------------------------------------------------------
 
@@ -185,8 +186,6 @@ class BatchRegistry:
 
     def _unschedule(self, batch: FactorBatch) -> None:
         """Drop the batch's current factors: from the schedule if pending, else from ISAM2."""
-        if any(b is batch for b in self._scheduled):
-            self._scheduled = [b for b in self._scheduled if b is not batch]
-        else:
+        if self._scheduled.pop(id(batch), None) is None:
             self._remove.extend(batch.indices)
         batch.indices = []

@@ -261,14 +261,15 @@ class PairEdges:
         res, jp, jd = self.whitened(m_host, m_target, depths, jacobians=True)
         assert jp is not None and jd is not None
         m = len(depths)
-        pose = np.einsum("nri,nrj->ij", jp, jp)
+        a = jp.reshape(-1, 12)  # rows of all edges
+        pose = a.T @ a
         cross = np.zeros((12, m))
-        cross[:, self.slots] = np.einsum("nri,nr->in", jp, jd)
-        g_pose = -np.einsum("nri,nr->i", jp, res)
+        cross[:, self.slots] = (jp * jd[:, :, None]).sum(axis=1).T
+        g_pose = -(a.T @ res.reshape(-1))
         g_depth = np.zeros(m)
-        g_depth[self.slots] = -np.einsum("nr,nr->n", jd, res)
+        g_depth[self.slots] = -(jd * res).sum(axis=1)
         diag = np.zeros(m)
-        diag[self.slots] = np.einsum("nr,nr->n", jd, jd)
+        diag[self.slots] = (jd * jd).sum(axis=1)
         return gtsam.HessianFactor(
             keys[0],
             keys[1],

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from mgslam import __version__
 from mgslam.errors import MgslamError
 
-SUBCOMMANDS = ("run", "synth", "eval")
+SUBCOMMANDS = ("run", "synth", "eval", "graph", "export", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -354,9 +354,9 @@ class Tracker:
         else:
             predicted = pose_prev
         hosts = frames[-cfg["patch_lifetime"] :]
-        live = np.concatenate([self.graph.patches_of(h) for h in hosts])
+        live = self._coarse_subset(hosts, prev)
         depth = self.backend.depths(live)
-        # positions of live patches in the previous frame: measured flow where known
+        # positions of the tracked patches in the previous frame: measured flow where known
         pos_prev = self._reproject(live, depth, pose_prev)[0]
         for row, k in enumerate(live):
             if k in self._last_flow:
@@ -396,16 +396,32 @@ class Tracker:
         timings["flow"] += time.perf_counter() - t2
         self._add_frame_patches(frame, n)
         t3 = time.perf_counter()
-        self.backend.update(extra_iterations=1)
+        self.backend.update()
         timings["backend"] += time.perf_counter() - t3
         for _ in range(cfg["iterations"] - 1):
-            if self._repredict(n):
-                t3 = time.perf_counter()
-                self.backend.update(extra_iterations=0)
-                timings["backend"] += time.perf_counter() - t3
+            # one Gauss-Newton round: re-measure moved edges, relinearize what moved, solve
+            changed = self._repredict(n)
+            t3 = time.perf_counter()
+            if self.backend.relinearize([BatchKind.WINDOW]) or changed:
+                self.backend.update()
+            timings["backend"] += time.perf_counter() - t3
         self._manage_keyframes()
         self._freeze_old_batches()
         self._confirm_keyframes()
+
+    def _coarse_subset(self, hosts: list[int], prev: int) -> np.ndarray:
+        """Patches aligned from the previous frame to locate the new one: all of the previous
+        frame's (their flow starts the new edges) and an even share of the others."""
+        budget = self.cfg["coarse_patches"]
+        own = self.graph.patches_of(prev)
+        others = np.concatenate([self.graph.patches_of(h) for h in hosts if h != prev] or [[]])
+        others = others.astype(np.int64)
+        tracked = np.array([k for k in others if int(k) in self._last_flow], dtype=np.int64)
+        pool = tracked if len(tracked) >= budget - len(own) else others
+        room = max(budget - len(own), 0)
+        if len(pool) > room:
+            pool = pool[np.linspace(0, len(pool) - 1, room).astype(np.int64)]
+        return np.concatenate([pool, own]).astype(np.int64)
 
     def _add_frame_patches(self, frame: Frame, n: int) -> None:
         """Sample the patches of frame ``n``; inverse depth starts at the recent median."""

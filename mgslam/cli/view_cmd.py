@@ -1,0 +1,56 @@
+"""``mgslam view``: a run's trajectory, keyframes, patch points and loop edges in rerun."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``view`` subcommand."""
+    p = subparsers.add_parser(
+        "view",
+        help="interactive 3D view of a run in rerun (optional: pip install 'mgslam[view]')",
+        description="Log a run's keyframes (camera frusta and images), trajectory, patch points "
+        "and loop edges to rerun: spawn the viewer, or save a .rrd recording.",
+    )
+    p.add_argument("run", metavar="RUN_DIR", help="run folder (or its graph.npz)")
+    p.add_argument("--save", metavar="FILE", help="write a .rrd recording instead of viewing")
+    p.add_argument("--no-images", action="store_true", help="leave the keyframe images out")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    import os
+    import tempfile
+
+    from mgslam.errors import MgslamError
+    from mgslam.inspect.graph import GraphSnapshot
+    from mgslam.inspect.view import import_rerun, log_snapshot
+
+    rr = import_rerun()
+    snap = GraphSnapshot.load(Path(args.run))
+    rec = rr.RecordingStream("mgslam")
+    if not args.save:
+        rec.spawn()
+        log_snapshot(snap, rec, images=not args.no_images)
+        rec.flush()
+        return 0
+    save = Path(args.save)
+    if not save.parent.is_dir():
+        raise MgslamError("the folder of the recording does not exist", save)
+    fd, tmp = tempfile.mkstemp(dir=save.parent, prefix=f".{save.name}.", suffix=".rrd")
+    os.close(fd)
+    try:
+        rec.save(tmp)
+        log_snapshot(snap, rec, images=not args.no_images)
+        rec.flush()
+        rec.disconnect()
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, save)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    print(f"wrote {save}")
+    return 0
