@@ -33,8 +33,8 @@ flow:
 backend:
   kind: isam2               # isam2 | batch
   huber: 1.5                # px; 0 disables the robust loss
-  relinearize_threshold: 0.01         # pose tangent change that triggers relinearization
-  depth_relinearize_threshold: 0.01   # the same for inverse depths
+  relinearize_threshold: 0.05         # pose change (rad, map units) that relinearizes a batch
+  depth_relinearize_threshold: 0.05   # the same for inverse depths
   relinearize_skip: 10
   pose_prior_sigma: 1.0e-4
   scale_prior_sigma: 1.0e-3
@@ -42,12 +42,12 @@ backend:
 
 loop:
   enabled: true
-  descriptor: clip          # clip | tiny (weight-free 32x24 tiny-image; also the fallback)
+  descriptor: clip          # clip | gradient (weight-free orientation histograms; the fallback)
   clip_model: ViT-B-32
   clip_pretrained: laion2b_s34b_b79k   # open_clip tag or a local checkpoint file
   tau_sim: 0.9              # cosine similarity of CLIP embeddings for a candidate
-  tau_sim_tiny: 0.6         # the same for the tiny-image descriptor
-  tau_flow: 40.0            # px (at 640 px width, scaled with it): median flow of a candidate
+  tau_sim_fallback: 0.7     # the same for the gradient descriptor
+  tau_flow: 80.0            # px (at 640 px width, scaled with it): median flow of a candidate
   r_recent: 30              # keyframes just before the new one that are never candidates
   min_inliers: 30           # essential-matrix RANSAC inliers (pycolmap) to accept a loop
   max_error: 2.0            # px (at 640 px width): RANSAC / Sampson threshold
@@ -76,7 +76,7 @@ mapping:
   final_downscale: 1        # final refinement resolution (1: full)
   seed_stride: 4            # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
-  seed_error: 0.1           # ... or the mean L1 colour error is above this
+  seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
   sampler_cells_x: 8        # render-guided sampling: grid cells across the image
   sampler_cells_y: 6
   sampler_radius: 8         # px suppressed around each chosen centre

@@ -204,27 +204,40 @@ class ISAM2Backend(GraphBackend):
         values.insert(keys[2], point[2])
         return gtsam.LinearContainerFactor(batch.edges.hessian(keys, *point), values)
 
-    def _moved(self, batch: EdgeBatch) -> bool:
+    def _moved(self, batch: EdgeBatch, cache: dict[int, np.ndarray] | None = None) -> bool:
+        """Whether the batch's poses or depths moved past the thresholds since linearization.
+
+        ``cache`` holds current pose matrices (keyed by X) and depth vectors (keyed by D)."""
         assert batch.linear_point is not None
+        cache = {} if cache is None else cache
+
+        def current(key: int, pose: bool) -> np.ndarray:
+            if key not in cache:
+                holder = self._holder(key)
+                cache[key] = holder.atPose3(key).matrix() if pose else holder.atVector(key)
+            return cache[key]
+
         m_host, m_target, depths = batch.linear_point
+        limit = self.relinearize_threshold
         for old, i in ((m_host, batch.host), (m_target, batch.target)):
-            new = self.pose(i)
-            cos = np.clip((np.trace(old[:3, :3].T @ new[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-            if np.arccos(cos) > self.relinearize_threshold:
+            new = current(X(i), True)
+            # |R_old - R_new|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
+            if np.linalg.norm(old[:3, :3] - new[:3, :3]) > np.sqrt(2) * limit:
                 return True
-            if np.linalg.norm(old[:3, 3] - new[:3, 3]) > self.relinearize_threshold:
+            if np.linalg.norm(old[:3, 3] - new[:3, 3]) > limit:
                 return True
-        change = np.abs(self.host_depths(batch.host) - depths)
+        change = np.abs(current(D(batch.host), False) - depths)
         return bool(change.max() > self.depth_relinearize_threshold)
 
     def relinearize(self, kinds: Iterable[BatchKind] | None = None) -> int:
         """Schedule the relinearization of moved edge batches of ``kinds`` (default: all)."""
         wanted = None if kinds is None else {BatchKind(k) for k in kinds}
+        cache: dict[int, np.ndarray] = {}
         count = 0
         for name, batch in self.edge_batches.items():
             if wanted is not None and self.registry[name].kind not in wanted:
                 continue
-            if self.registry.is_pending(name) or not self._moved(batch):
+            if self.registry.is_pending(name) or not self._moved(batch, cache):
                 continue
             self.registry.relinearize(name, [self._edge_factor(batch)])
             count += 1

@@ -74,11 +74,12 @@ class LKFlow:
             criteria=self.criteria,
             flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
         )
-        return (
-            out.reshape(-1, 2).astype(np.float64),
-            status.reshape(-1) > 0,
-            err.reshape(-1).astype(np.float64),
-        )
+        with np.errstate(invalid="ignore"):  # lost points may carry garbage errors
+            return (
+                out.reshape(-1, 2).astype(np.float64),
+                status.reshape(-1) > 0,
+                err.reshape(-1).astype(np.float64),
+            )
 
     def track(
         self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray | None = None

@@ -155,9 +155,14 @@ class Tracker:
         return name
 
     def optimize_global(self, iterations: int = 3) -> None:
-        """Global optimization of the whole graph (after loop batches were added)."""
+        """Global optimization of the whole graph (after loop batches were added): solve, then
+        relinearize every batch the correction moved (frozen ones too) and solve again."""
         t = time.perf_counter()
-        self.backend.update(extra_iterations=iterations)
+        self.backend.update()
+        for _ in range(iterations):
+            if not self.backend.relinearize():
+                break
+            self.backend.update()
         self.stats.timings["loop_optimization"] += time.perf_counter() - t
 
     def _confirm_keyframes(self, everything: bool = False) -> None:

@@ -1,0 +1,1 @@
+"""Loop closure: keyframe embeddings, candidate search, two-view verification, loop batches."""

@@ -1,0 +1,272 @@
+"""The loop closer: a keyframe listener of the tracker with an embedding/verification worker.
+
+On the tracking thread the listener only queues the keyframe (image, patch centres) and applies
+loops that the worker has verified since: loop batches in both directions, then the global
+optimization. The worker embeds queued keyframes in batches, searches candidates among the
+older keyframes and verifies them (flow magnitude, pycolmap two-view geometry).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import threading
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mgslam.camera import Intrinsics
+from mgslam.frontend.flow import to_grey
+from mgslam.loop.detection import LoopVerifier, Verification, find_candidates
+from mgslam.loop.embedding import ImageEmbedder, make_embedder
+from mgslam.loop.index import KeyframeIndex, thumbnail
+
+if TYPE_CHECKING:
+    from mgslam.frontend.tracker import Keyframe, Tracker
+
+
+@dataclass
+class _Entry:
+    """A keyframe as the worker keeps it."""
+
+    frame: int
+    timestamp: float
+    path: str
+    image: np.ndarray | None  # RGB until embedded
+    grey: np.ndarray
+    thumb: np.ndarray
+    patch_ids: np.ndarray
+    centres: np.ndarray
+    embedding: np.ndarray | None = None
+
+
+@dataclass
+class LoopProposal:
+    """A verified loop, waiting for the tracking thread to add it to the graph."""
+
+    new: _Entry
+    old: _Entry
+    similarity: float
+    forward: Verification
+    reverse_targets: np.ndarray
+    reverse_confidences: np.ndarray
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr)
+
+
+def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (degrees) of the rotation between the rotation parts of poses ``a`` and ``b``."""
+    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
+    return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+
+
+class LoopCloser:
+    """Detects loops among the tracker's keyframes and closes them in its factor graph."""
+
+    def __init__(
+        self,
+        config: Mapping[str, Any],
+        intrinsics: Intrinsics,
+        embedder: ImageEmbedder | None = None,
+        warn: Callable[[str], None] = _stderr,
+    ):
+        self.embedder = embedder if embedder is not None else make_embedder(config, warn)
+        clip = self.embedder.supports_text
+        self.tau_sim = float(config["tau_sim"] if clip else config["tau_sim_fallback"])
+        self.r_recent = int(config["r_recent"])
+        self.max_candidates = int(config["max_candidates"])
+        self.cooldown = int(config["cooldown"])
+        self.batch_size = max(int(config["batch_size"]), 1)
+        self.iterations = int(config["iterations"])
+        self.verifier = LoopVerifier(
+            intrinsics, config["tau_flow"], config["min_inliers"], config["max_error"]
+        )
+        self.loops: list[dict[str, Any]] = []
+        self.counts: Counter[str] = Counter()
+        self._entries: list[_Entry] = []
+        self._matrix = np.zeros((0, 0), dtype=np.float32)
+        self._last_loop: int | None = None  # entry position of the last verified new keyframe
+        self._queue: queue.Queue[_Entry | None] = queue.Queue()
+        self._proposals: queue.Queue[LoopProposal] = queue.Queue()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="loop-closer", daemon=True)
+        self._thread.start()
+
+    # tracking thread ------------------------------------------------------------------------
+    def on_keyframe(self, tracker: Tracker, keyframe: Keyframe) -> None:
+        """Keyframe listener: queue the keyframe, close the loops verified meanwhile."""
+        self._check_worker()
+        ids = np.asarray(keyframe.patches, dtype=np.int64)
+        self._queue.put(
+            _Entry(
+                keyframe.frame,
+                float(keyframe.timestamp),
+                keyframe.path or "",
+                keyframe.image,
+                to_grey(keyframe.image),
+                thumbnail(keyframe.image),
+                ids,
+                tracker.graph.centre[ids].copy(),
+            )
+        )
+        self._apply_ready(tracker)
+
+    def finish(self, tracker: Tracker | None) -> None:
+        """Wait for the worker to handle every queued keyframe and close the remaining loops."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._check_worker()
+        if tracker is not None:
+            self._apply_ready(tracker)
+
+    def close(self) -> None:
+        """Stop the worker without closing further loops (after an error elsewhere)."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+
+    def index(self, tracker: Tracker | None) -> KeyframeIndex:
+        """The keyframe index with the current pose estimates (call after ``finish``)."""
+        entries = [e for e in self._entries if e.embedding is not None]
+        poses = (
+            tracker.backend.poses([e.frame for e in entries])
+            if tracker is not None and entries
+            else np.zeros((0, 4, 4))
+        )
+        dim = self._matrix.shape[1] if len(self._matrix) else 0
+        return KeyframeIndex(
+            descriptor=self.embedder.descriptor,
+            frames=np.array([e.frame for e in entries], dtype=np.int64),
+            timestamps=np.array([e.timestamp for e in entries], dtype=np.float64),
+            poses=poses,
+            paths=[e.path for e in entries],
+            embeddings=self._matrix[: len(entries)] if entries else np.zeros((0, dim), np.float32),
+            thumbnails=np.stack([e.thumb for e in entries])
+            if entries
+            else KeyframeIndex(descriptor="").thumbnails,
+        )
+
+    def write_index(self, path: str | Path, tracker: Tracker | None) -> None:
+        self.index(tracker).write(path)
+
+    def stats(self) -> dict[str, Any]:
+        """What detection did: descriptor, keyframes, candidates and rejections by reason."""
+        return {
+            "descriptor": self.embedder.descriptor,
+            "tau_sim": self.tau_sim,
+            "keyframes": len(self._entries),
+            **{k: int(v) for k, v in sorted(self.counts.items())},
+            "loops": len(self.loops),
+        }
+
+    def _check_worker(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _apply_ready(self, tracker: Tracker) -> None:
+        while True:
+            try:
+                proposal = self._proposals.get_nowait()
+            except queue.Empty:
+                return
+            self._apply(tracker, proposal)
+
+    def _apply(self, tracker: Tracker, p: LoopProposal) -> None:
+        """Add both directions' loop batches and optimize globally; record the correction."""
+        new, old = p.new, p.old
+        before = tracker.backend.pose(new.frame)
+        batches = []
+        for host, target, ids, targets, conf in (
+            (new, old, new.patch_ids, p.forward.targets, p.forward.confidences),
+            (old, new, old.patch_ids, p.reverse_targets, p.reverse_confidences),
+        ):
+            try:
+                batches.append(tracker.add_loop_edges(host.frame, target.frame, ids, targets, conf))
+            except ValueError:  # too few confident edges in this direction
+                self.counts["directions_dropped"] += 1
+        if not batches:
+            return
+        tracker.optimize_global(self.iterations)
+        after = tracker.backend.pose(new.frame)
+        self.loops.append(
+            {
+                "frames": [int(new.frame), int(old.frame)],
+                "timestamps": [new.timestamp, old.timestamp],
+                "similarity": round(p.similarity, 4),
+                "inliers": int(p.forward.inliers),
+                "flow_px": round(p.forward.flow_px, 2),
+                "edges": int(
+                    np.count_nonzero(p.forward.confidences > 0)
+                    + np.count_nonzero(p.reverse_confidences > 0)
+                ),
+                "batches": batches,
+                "correction_m": float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
+                "correction_deg": rotation_angle_deg(before, after),
+            }
+        )
+
+    # worker thread --------------------------------------------------------------------------
+    def _work(self) -> None:
+        try:
+            while True:
+                item = self._queue.get()
+                if item is None:
+                    return
+                batch, stop = [item], False
+                while len(batch) < self.batch_size:
+                    try:
+                        more = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if more is None:
+                        stop = True
+                        break
+                    batch.append(more)
+                vectors = self.embedder.embed_images([e.image for e in batch])
+                for entry, vector in zip(batch, vectors, strict=True):
+                    entry.image = None
+                    entry.embedding = vector
+                    self._detect(entry)
+                    self._append(entry)
+                if stop:
+                    return
+        except BaseException as exc:  # noqa: BLE001 - handed to the tracking thread
+            self._error = exc
+
+    def _append(self, entry: _Entry) -> None:
+        self._entries.append(entry)
+        row = entry.embedding[None].astype(np.float32)
+        self._matrix = row if len(self._matrix) == 0 else np.concatenate([self._matrix, row])
+
+    def _detect(self, entry: _Entry) -> None:
+        """Search and verify candidates of ``entry`` among the entries before it."""
+        position = len(self._entries)
+        if self._last_loop is not None and position - self._last_loop <= self.cooldown:
+            return
+        candidates = find_candidates(
+            self._matrix, entry.embedding, self.r_recent, self.tau_sim, self.max_candidates
+        )
+        for row, similarity in candidates:
+            self.counts["candidates"] += 1
+            old = self._entries[row]
+            result = self.verifier.verify(entry.grey, old.grey, entry.centres)
+            if not result.accepted:
+                self.counts[f"rejected_{result.stage}"] += 1
+                continue
+            assert result.essential is not None
+            targets, conf = self.verifier.reverse(
+                old.grey, entry.grey, old.centres, result.essential
+            )
+            self.counts["verified"] += 1
+            self._last_loop = position
+            self._proposals.put(LoopProposal(entry, old, similarity, result, targets, conf))
+            return
