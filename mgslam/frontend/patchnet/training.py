@@ -275,7 +275,7 @@ def loss_fn(
         "loss": float(loss.detach()),
         "epe": float(final[valid].mean()),
         "epe_init": float(init.mean()),
-        "conf_bce": float(conf_loss),
+        "conf_bce": float(conf_loss.detach()),
     }
 
 
