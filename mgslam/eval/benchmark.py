@@ -1,0 +1,586 @@
+"""The benchmark harness: synthetic sequences, trials of our system and the peers, one table.
+
+A trial is one system (``ours``: loop closure and mapping on; ``ours-noloop``: both off;
+``orb-vo``; ``colmap``) on one sequence with one seed. Every trial runs in a fresh process (a
+process pool with one task per worker, or a Ray task on a fresh worker) so the peak memory is
+that trial's. Each figure in the table is the median over the trials. COLMAP runs on the
+keyframes our system chose in the trial with the same index (every ``colmap_stride``-th frame
+where ours did not run), so the two are compared on the same images.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import statistics
+import sys
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from mgslam.errors import MgslamError
+
+__all__ = [
+    "SYSTEMS",
+    "BenchConfig",
+    "SequenceSpec",
+    "TrialSpec",
+    "default_sequences",
+    "format_table",
+    "prepare_sequences",
+    "run_benchmark",
+    "run_trial",
+    "run_trials",
+    "summarize",
+]
+
+SYSTEMS = ("ours", "ours-noloop", "orb-vo", "colmap")
+SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+LAP_FRAMES = 400  # frames per lap of the loop path (the built-in sequence's density)
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """A synthetic sequence: a path ('loop', 'line' or a trajectory file) rendered at ``rate``.
+
+    ``laps`` > 1 repeats the loop path (``frames`` per lap) as one long trajectory.
+    """
+
+    name: str
+    path: str
+    frames: int
+    rate: float = 15.0
+    seed: int = 0
+    laps: int = 1
+
+
+def default_sequences(shared: Path | None = None) -> list[SequenceSpec]:
+    """The loop room, TUM fr1/xyz motion, EuRoC V1_01 motion and a three-lap loop."""
+    data = SHARED_DATA if shared is None else Path(shared)
+    return [
+        SequenceSpec("loop-room", "loop", LAP_FRAMES),
+        SequenceSpec(
+            "tum-fr1-xyz",
+            str(data / "trajectories" / "tum" / "freiburg1_xyz-groundtruth.txt"),
+            400,
+        ),
+        SequenceSpec("euroc-v1_01", str(data / "trajectories" / "euroc" / "V1_01_easy.txt"), 400),
+        SequenceSpec("long-loop", "loop", LAP_FRAMES, laps=3),
+    ]
+
+
+def _loop_file(spec: SequenceSpec, cache: Path, count: int) -> Path:
+    """A trajectory file of the first ``count`` poses of ``spec.laps`` laps of the loop path.
+
+    Rendering from a file places the path in the room anew (see ``camera_path``), so a
+    partial or repeated loop is the same motion, not the same coordinates, as the full lap.
+    """
+    from mgslam.data.synthetic import camera_path
+    from mgslam.eval.trajectory import Trajectory, write_tum
+
+    name = f"loop-{spec.laps}x{spec.frames}-first{count}-{spec.rate:g}hz-s{spec.seed}.txt"
+    path = cache / "paths" / name
+    if path.is_file():
+        return path
+    lap = camera_path("loop", spec.frames, spec.rate, spec.seed)
+    # one pose more than rendered: the resampling must not lose the last frame to the
+    # rounding of the file's timestamps
+    poses = np.concatenate([lap.poses] * (spec.laps + 1))[: count + 1]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_tum(path, Trajectory(np.arange(len(poses)) / spec.rate, poses))
+    return path
+
+
+def prepare_sequences(
+    specs: Iterable[SequenceSpec],
+    cache: str | Path,
+    width: int,
+    height: int,
+    max_frames: int = 0,
+    progress: bool = True,
+) -> dict[str, Path]:
+    """Render (or find in ``cache``) every sequence at ``width`` x ``height``; name -> folder.
+
+    With ``max_frames`` only the first that many frames of each are rendered.
+    """
+    from mgslam.data.synthetic import cached_sequence
+
+    cache = Path(cache).expanduser()
+    folders: dict[str, Path] = {}
+    for spec in specs:
+        total = spec.frames * max(spec.laps, 1)
+        count = min(total, max_frames) if max_frames else total
+        if spec.path == "loop" and count < total or spec.laps > 1:
+            source = str(_loop_file(spec, cache, count).resolve())
+        elif spec.path in ("loop", "line"):
+            if count < total:
+                raise MgslamError(f"the 'line' path cannot be cut to {count} frames")
+            source = spec.path
+        else:
+            file = Path(spec.path)
+            if not file.is_file():
+                raise MgslamError("trajectory file of a benchmark sequence is missing", file)
+            source = str(file.resolve())
+        folder = cache / f"{spec.name}-{count}-{spec.rate:g}hz-s{spec.seed}-{width}x{height}"
+        folders[spec.name] = cached_sequence(
+            folder, source, count, spec.rate, spec.seed, width, height, progress
+        )
+    return folders
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One system on one sequence folder with one seed (picklable, for any executor)."""
+
+    sequence: str
+    folder: str
+    system: str
+    trial: int
+    seed: int
+    width: int
+    height: int
+    max_frames: int = 0
+    threads: int = 1
+    keyframes: tuple[float, ...] | None = None  # COLMAP's images (timestamps)
+    colmap_stride: int = 5
+    colmap_features: int = 4096
+    orb_features: int = 2000
+    overrides: tuple[tuple[str, Any], ...] = ()  # extra config keys for ours: ("a.b", value)
+
+
+def _limit_threads(threads: int) -> None:
+    """Pin numpy/torch/OpenCV to ``threads`` threads in this (trial) process."""
+    n = max(int(threads), 1)
+    for name in _THREAD_VARS:  # for libraries loaded later; the pool sets them at start
+        os.environ[name] = str(n)
+    import cv2
+
+    cv2.setNumThreads(n)
+    try:
+        import torch
+
+        torch.set_num_threads(n)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+def _frames(spec: TrialSpec) -> tuple[list[Any], Any]:
+    """The trial's frames (as our reader yields them) and the ground truth."""
+    from mgslam.data.detect import open_sequence
+
+    reader = open_sequence(spec.folder, width=spec.width, height=spec.height)
+    frames = []
+    for frame in reader:
+        frames.append(frame)
+        if spec.max_frames and len(frames) >= spec.max_frames:
+            break
+    return frames, reader.ground_truth()
+
+
+def _peak_memory_mb() -> float:
+    from mgslam.slam import peak_memory_mb
+
+    return peak_memory_mb()
+
+
+def _run_ours(spec: TrialSpec) -> dict[str, Any]:
+    from mgslam.config import load_config
+    from mgslam.data.detect import open_sequence
+    from mgslam.slam import run_slam
+
+    enabled = spec.system == "ours"
+    layer: dict[str, Any] = {
+        "data": {"max_frames": spec.max_frames, "width": spec.width, "height": spec.height},
+        "loop": {"enabled": enabled},
+        "mapping": {"enabled": enabled},
+        "run": {"seed": spec.seed, "threads": spec.threads},
+    }
+    for key, value in spec.overrides:
+        node = layer
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    config = load_config("synthetic", overrides=[layer])
+    reader = open_sequence(spec.folder, width=spec.width, height=spec.height)
+    with tempfile.TemporaryDirectory(prefix="mgslam-bench-") as out:
+        result = run_slam(reader, config, Path(out), progress=False)
+    s = result.summary
+    frames = max(int(s.get("frames", 0)), 1)
+    stages = {k: 1e3 * v / frames for k, v in (s.get("time_per_stage_s") or {}).items()}
+    mapping = s.get("mapping") if isinstance(s.get("mapping"), dict) else {}
+    psnr = mapping.get("keyframe_psnr", mapping.get("psnr")) if mapping else None
+    loops = s.get("loops")
+    return {
+        "ate": (s.get("ate") or {}).get("ate.rmse"),
+        "psnr": psnr,
+        "fps": s.get("fps"),
+        "time_s": s.get("time_s"),
+        "frames": s.get("frames"),
+        "registered": s.get("frames_with_pose"),
+        "stages_ms": stages,
+        "backend_ms": (s.get("backend_update_ms") or {}).get("median"),
+        "peak_memory_mb": s.get("peak_memory_mb"),
+        "loops": len(loops) if isinstance(loops, list) else loops,
+        "keyframes": [float(t) for t in result.keyframes.timestamps],
+    }
+
+
+def _run_peer(spec: TrialSpec) -> dict[str, Any]:
+    from mgslam.eval.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
+
+    frames, gt = _frames(spec)
+    if spec.system == "orb-vo":
+        result = orb_vo(frames, features=spec.orb_features, seed=spec.seed, threads=spec.threads)
+    else:
+        if spec.keyframes:
+            chosen = select_keyframes(frames, spec.keyframes)
+        else:
+            chosen = frames[:: max(spec.colmap_stride, 1)]
+        result = colmap_mapping(
+            chosen,
+            seed=spec.seed,
+            threads=spec.threads,
+            max_features=spec.colmap_features,
+        )
+    return {
+        "ate": None if gt is None else peer_ate(gt, result),
+        "fps": len(frames) / result.seconds if result.seconds > 0 else None,
+        "time_s": result.seconds,
+        "frames": len(frames),
+        "images": result.frames,
+        "registered": result.registered,
+        "peak_memory_mb": _peak_memory_mb(),
+    }
+
+
+def run_trial(spec: TrialSpec) -> dict[str, Any]:
+    """Run one trial here; a JSON-ready dict of its figures (``error`` set where it failed)."""
+    _limit_threads(spec.threads)
+    record: dict[str, Any] = {
+        "sequence": spec.sequence,
+        "system": spec.system,
+        "trial": spec.trial,
+        "seed": spec.seed,
+        "error": None,
+    }
+    started = time.perf_counter()
+    try:
+        if spec.system in ("ours", "ours-noloop"):
+            record.update(_run_ours(spec))
+        elif spec.system in ("orb-vo", "colmap"):
+            record.update(_run_peer(spec))
+        else:
+            raise MgslamError(f"unknown system {spec.system!r} (known: {', '.join(SYSTEMS)})")
+    except MgslamError as exc:
+        record["error"] = str(exc)
+    except Exception as exc:  # a failed trial is a row of '-', not a lost sweep
+        record["error"] = f"{type(exc).__name__}: {exc}"
+        record["traceback"] = traceback.format_exc(limit=8)
+    record["wall_s"] = time.perf_counter() - started
+    return record
+
+
+# ----------------------------------------------------------------------------- executors
+
+
+def _ray_runner(address: str, threads: int) -> Callable[[list[TrialSpec]], list[dict[str, Any]]]:
+    """Run trials as Ray tasks on the cluster at ``address`` (a fresh worker for each)."""
+    try:
+        import ray
+    except ImportError:
+        raise MgslamError("ray is not installed: pip install 'mgslam[ray]'") from None
+
+    def run(specs: list[TrialSpec]) -> list[dict[str, Any]]:
+        if not ray.is_initialized():
+            ray.init(address=address, log_to_driver=False)
+        remote = ray.remote(num_cpus=max(threads, 1), max_calls=1)(run_trial)
+        return list(ray.get([remote.remote(s) for s in specs]))
+
+    return run
+
+
+def run_trials(
+    specs: Sequence[TrialSpec],
+    jobs: int = 1,
+    executor: str = "process",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
+    """Run ``specs`` and return their records in the same order.
+
+    ``executor``: "process" (a pool of ``jobs`` processes, one trial per process), "serial"
+    (in this process, one after another: peak memory is then cumulative) or "ray".
+    """
+    specs = list(specs)
+    if not specs:
+        return []
+    if executor == "ray":
+        if not ray_address:
+            raise MgslamError("the ray executor needs a cluster address (--ray ADDRESS)")
+        return _ray_runner(ray_address, specs[0].threads)(specs)
+    bar = tqdm(
+        total=len(specs), unit="trial", desc="benchmark", disable=not progress, file=sys.stderr
+    )
+    records: list[dict[str, Any] | None] = [None] * len(specs)
+    with bar:
+        if executor == "serial":
+            for i, spec in enumerate(specs):
+                records[i] = run_trial(spec)
+                bar.update()
+        elif executor == "process":
+            context = multiprocessing.get_context("spawn")
+            saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+            os.environ.update({k: str(max(specs[0].threads, 1)) for k in _THREAD_VARS})
+            try:
+                pool = ProcessPoolExecutor(
+                    max_workers=max(int(jobs), 1), mp_context=context, max_tasks_per_child=1
+                )
+            finally:  # the workers inherit the thread limits set above at their start
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+            with pool:
+                futures = {pool.submit(run_trial, spec): i for i, spec in enumerate(specs)}
+                from concurrent.futures import as_completed
+
+                for future in as_completed(futures):
+                    records[futures[future]] = future.result()
+                    bar.update()
+        else:
+            raise MgslamError(f"unknown executor {executor!r}: use process, serial or ray")
+    return [r for r in records if r is not None]
+
+
+# ----------------------------------------------------------------------------- the sweep
+
+
+@dataclass
+class BenchConfig:
+    """What ``run_benchmark`` runs."""
+
+    sequences: list[SequenceSpec] = field(default_factory=default_sequences)
+    systems: tuple[str, ...] = SYSTEMS
+    trials: int = 5
+    max_frames: int = 0  # 0: every frame of each sequence
+    width: int = 640
+    height: int = 480
+    threads: int = 1
+    cache: Path = Path("~/.cache/mgslam/bench")
+    jobs: int = 1
+    executor: str = "process"
+    ray_address: str | None = None
+    colmap_stride: int = 5
+    colmap_features: int = 4096
+    seed: int = 0
+    progress: bool = True
+
+
+def _specs(
+    cfg: BenchConfig,
+    folders: dict[str, Path],
+    systems: Iterable[str],
+    keyframes: dict[tuple[str, int], tuple[float, ...]] | None = None,
+) -> list[TrialSpec]:
+    out = []
+    for seq in cfg.sequences:
+        for system in systems:
+            for trial in range(cfg.trials):
+                out.append(
+                    TrialSpec(
+                        sequence=seq.name,
+                        folder=str(folders[seq.name]),
+                        system=system,
+                        trial=trial,
+                        seed=cfg.seed + trial,
+                        width=cfg.width,
+                        height=cfg.height,
+                        max_frames=cfg.max_frames,
+                        threads=cfg.threads,
+                        keyframes=(keyframes or {}).get((seq.name, trial)),
+                        colmap_stride=cfg.colmap_stride,
+                        colmap_features=cfg.colmap_features,
+                    )
+                )
+    return out
+
+
+def run_benchmark(cfg: BenchConfig) -> list[dict[str, Any]]:
+    """Render the sequences, run every trial (COLMAP after ours, on its keyframes); records."""
+    unknown = [s for s in cfg.systems if s not in SYSTEMS]
+    if unknown:
+        raise MgslamError(f"unknown system {unknown[0]!r} (known: {', '.join(SYSTEMS)})")
+    if cfg.trials < 1:
+        raise MgslamError(f"trials must be at least 1, not {cfg.trials}")
+    folders = prepare_sequences(
+        cfg.sequences, cfg.cache, cfg.width, cfg.height, cfg.max_frames, cfg.progress
+    )
+    first = [s for s in cfg.systems if s != "colmap"]
+    records = run_trials(
+        _specs(cfg, folders, first), cfg.jobs, cfg.executor, cfg.ray_address, cfg.progress
+    )
+    if "colmap" in cfg.systems:
+        keyframes = {
+            (r["sequence"], r["trial"]): tuple(r["keyframes"])
+            for r in records
+            if r["system"] == "ours" and not r["error"] and len(r.get("keyframes") or []) >= 3
+        }
+        records += run_trials(
+            _specs(cfg, folders, ["colmap"], keyframes),
+            cfg.jobs,
+            cfg.executor,
+            cfg.ray_address,
+            cfg.progress,
+        )
+    return records
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+def _median(values: Iterable[Any]) -> float | None:
+    numbers = [float(v) for v in values if isinstance(v, int | float) and np.isfinite(v)]
+    return statistics.median(numbers) if numbers else None
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (sequence, system): medians over the trials, our ATE/time over theirs.
+
+    ``ours`` gives the loop-closure ATE, PSNR, speed and memory; ``ours-noloop`` its ATE
+    without loop closure (shown on the ``ours`` row). Missing figures are None.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["sequence"], r["system"]), []).append(r)
+    sequences = list(dict.fromkeys(r["sequence"] for r in records))
+    rows: list[dict[str, Any]] = []
+    for seq in sequences:
+        med: dict[str, dict[str, Any]] = {}
+        for system in SYSTEMS:
+            trials = groups.get((seq, system))
+            if not trials:
+                continue
+            good = [t for t in trials if not t.get("error")]
+            stage_names = sorted({k for t in good for k in (t.get("stages_ms") or {})})
+            med[system] = {
+                "sequence": seq,
+                "system": system,
+                "trials": len(trials),
+                "failed": len(trials) - len(good),
+                "ate": _median(t.get("ate") for t in good),
+                "psnr": _median(t.get("psnr") for t in good),
+                "fps": _median(t.get("fps") for t in good),
+                "time_s": _median(t.get("time_s") for t in good),
+                "registered": _median(t.get("registered") for t in good),
+                "frames": _median(t.get("frames") for t in good),
+                "images": _median(t.get("images") for t in good),
+                "peak_memory_mb": _median(t.get("peak_memory_mb") for t in good),
+                "loops": _median(t.get("loops") for t in good),
+                "stages_ms": {
+                    k: _median((t.get("stages_ms") or {}).get(k) for t in good) for k in stage_names
+                },
+                "errors": sorted({str(t["error"]) for t in trials if t.get("error")}),
+            }
+        ours = med.get("ours")
+        if ours is not None and "ours-noloop" in med:
+            ours["ate_noloop"] = med["ours-noloop"]["ate"]
+        for system in SYSTEMS:
+            if system not in med or (system == "ours-noloop" and ours is not None):
+                continue
+            row = med[system]
+            if ours is not None and system not in ("ours", "ours-noloop"):
+                row["ate_ratio"] = _ratio(ours["ate"], row["ate"])
+                row["time_ratio"] = _ratio(ours["time_s"], row["time_s"])
+            rows.append(row)
+    return rows
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a is not None and b is not None and b > 0 else None
+
+
+def _fmt(value: Any, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+COLUMNS = (
+    "sequence",
+    "system",
+    "ATE loop [m]",
+    "ATE no loop [m]",
+    "PSNR [dB]",
+    "posed",
+    "FPS",
+    "time [s]",
+    "ms/frame by stage",
+    "peak mem [MiB]",
+    "ATE ours/this",
+    "time ours/this",
+)
+
+
+def format_table(rows: Sequence[dict[str, Any]]) -> str:
+    """The summary rows as one markdown table ('-' where a figure is missing)."""
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    for row in rows:
+        ours = row["system"] in ("ours", "ours-noloop")
+        stages = row.get("stages_ms") or {}
+        stage_text = ", ".join(
+            f"{k} {v:.0f}"
+            for k, v in sorted(stages.items(), key=lambda kv: -(kv[1] or 0))
+            if v is not None
+        )
+        posed = "-"
+        given = row.get("images") or row.get("frames")  # COLMAP sees only the keyframes
+        if row.get("registered") is not None and given:
+            posed = f"{row['registered']:.0f}/{given:.0f}"
+        ate_loop = row["ate"] if row["system"] == "ours" else None
+        ate_noloop = row.get("ate_noloop") if row["system"] == "ours" else None
+        if not ours:  # peers have no loop closure
+            ate_noloop = row["ate"]
+        if row["system"] == "ours-noloop":
+            ate_noloop = row["ate"]
+        name = row["system"] + (f" ({row['failed']} failed)" if row.get("failed") else "")
+        cells = [
+            row["sequence"],
+            name,
+            _fmt(ate_loop, 4),
+            _fmt(ate_noloop, 4),
+            _fmt(row.get("psnr"), 2),
+            posed,
+            _fmt(row.get("fps"), 2),
+            _fmt(row.get("time_s"), 1),
+            stage_text or "-",
+            _fmt(row.get("peak_memory_mb"), 0),
+            _fmt(row.get("ate_ratio"), 2),
+            _fmt(row.get("time_ratio"), 2),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def quick_config(**changes: Any) -> BenchConfig:
+    """The smoke configuration: 60 frames at 320x240, one trial, every sequence."""
+    return replace(BenchConfig(trials=1, max_frames=60, width=320, height=240), **changes)
+
+
+def records_json(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Records without tracebacks and keyframe lists (for a compact JSON dump)."""
+    drop = ("traceback", "keyframes")
+    return [{k: v for k, v in r.items() if k not in drop} for r in records]
+
+
+def spec_dict(spec: SequenceSpec) -> dict[str, Any]:
+    """A sequence spec as plain data."""
+    return asdict(spec)
