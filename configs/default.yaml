@@ -59,8 +59,8 @@ loop:
 mapping:
   enabled: true
   window: 7
-  iterations: 30
-  final_iterations: 300
+  iterations: 10            # window training steps per keyframe (CPU: each step renders once)
+  final_iterations: 100     # refinement steps over all keyframes after tracking
   ssim_weight: 0.2
   scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
   scale_weight: 1.0

@@ -264,7 +264,7 @@ def test_plot_writes_a_png_atomically(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.parent.iterdir()) == ["traj.png"]
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    with pytest.raises(MgslamError, match="cannot write plot"):
+    with pytest.raises(MgslamError, match="cannot write"):
         plot_trajectories(gt, gt, blocker / "traj.png", "t")
 
 

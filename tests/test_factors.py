@@ -442,9 +442,7 @@ def gauge_priors(poses: list[gtsam.Pose3], patches: dict) -> gtsam.NonlinearFact
     host_depths = np.array([d for host, _, d in patches.values() if host == 0])
     sigmas = np.full(len(host_depths), 1e6)
     sigmas[0] = 1e-6  # the scale gauge: one inverse depth of frame 0
-    graph.add(
-        gtsam.PriorFactorVector(D(0), host_depths, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
-    )
+    graph.add(gtsam.PriorFactorVector(D(0), host_depths, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
     return graph
 
 

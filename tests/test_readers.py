@@ -291,7 +291,7 @@ def test_tum_empty_sequence(tmp_path: Path) -> None:
         open_sequence(root)
 
 
-def test_iteration_is_lazy_and_corrupt_image_fails(tmp_path: Path) -> None:
+def test_iteration_is_lazy_and_corrupt_image_is_skipped(tmp_path: Path, capsys) -> None:
     root = tmp_path / "rgbd_dataset_freiburg3_lazy"
     make_tum(root)
     reader = TumReader(root, RAW_W, RAW_H)  # fr3 has no distortion: output equals input pixels
@@ -304,9 +304,10 @@ def test_iteration_is_lazy_and_corrupt_image_fails(tmp_path: Path) -> None:
     next(frames)
     second = next(frames)
     np.testing.assert_array_equal(second.image, replacement[:, :, ::-1])
-    with pytest.raises(MgslamError) as info:
-        next(frames)
-    assert str(paths[2]) in str(info.value)
+    third = next(frames)  # the corrupt frame 2 is skipped with a one-line warning
+    assert third.index == 3 and reader.skipped == [2]
+    warning = capsys.readouterr().err.strip().splitlines()
+    assert len(warning) == 1 and "skipping frame 2" in warning[0] and str(paths[2]) in warning[0]
 
 
 def test_image_of_other_size_fails_on_iteration(tmp_path: Path) -> None:

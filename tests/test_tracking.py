@@ -18,6 +18,7 @@ from mgslam.slam import run_slam
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FRAMES = 30
+TRACKING_ONLY = {"loop": {"enabled": False}, "mapping": {"enabled": False}}
 
 
 class FrameList:
@@ -57,7 +58,7 @@ def loop_frames() -> FrameList:
 
 def _config(backend: str, relinearize_skip: int = 10):
     backend_section = {"kind": backend, "relinearize_skip": relinearize_skip}
-    return load_config("synthetic", overrides=[{"backend": backend_section}])
+    return load_config("synthetic", overrides=[{"backend": backend_section, **TRACKING_ONLY}])
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +115,8 @@ def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
     if not root.is_dir():
         pytest.skip(f"{root} is absent (../shared/data holds the real EuRoC snippet)")
     reader = open_sequence(root, width=320, height=240)
-    result = run_slam(reader, load_config("euroc"), tmp_path / "run", progress=False)
+    config = load_config("euroc", overrides=[TRACKING_ONLY])
+    result = run_slam(reader, config, tmp_path / "run", progress=False)
     summary = result.summary
     assert summary["frames"] == 95
     # 1.5 cm of motion: either it waits for parallax, or every pose it writes is finite and small

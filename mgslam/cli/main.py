@@ -6,15 +6,23 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from mgslam import __version__
 from mgslam.errors import MgslamError
 
-SUBCOMMANDS = ("run", "synth", "eval", "graph", "export", "view")
+SUBCOMMANDS = ("run", "synth", "eval", "query", "graph", "export", "view", "render", "eval-map")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line (exit status 2), like every other bad input."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="mgslam",
         description="Monocular Gaussian SLAM: track a camera from RGB video, close loops "
         "with CLIP, "
@@ -23,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"mgslam {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in SUBCOMMANDS:
-        importlib.import_module(f"mgslam.cli.{name}_cmd").register(subparsers)
+        module = name.replace("-", "_")  # eval-map -> eval_map_cmd
+        importlib.import_module(f"mgslam.cli.{module}_cmd").register(subparsers)
     return parser
 
 
@@ -33,6 +42,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         status = args.func(args)
     except MgslamError as exc:
+        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a file the library did not name: still one line, the file in it
         print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

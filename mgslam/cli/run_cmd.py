@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import os
-import sys
+import tempfile
 from pathlib import Path
 
 from mgslam.errors import MgslamError
@@ -36,7 +36,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--flow",
         choices=("lk", "learned", "dpvo"),
         default=None,
-        help="patch flow: lk (pyramidal Lucas-Kanade, default)",
+        help="patch flow: lk (pyramidal Lucas-Kanade, default), learned (our patch network), "
+        "dpvo (DPVO's released weights, with --weights dpvo.pth)",
+    )
+    p.add_argument(
+        "--weights", metavar="FILE", help="patch network checkpoint for --flow learned|dpvo"
     )
     p.add_argument(
         "--config",
@@ -68,7 +72,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--overwrite", action="store_true", help="allow writing into a folder that holds a run"
     )
     p.add_argument("--no-loop", action="store_true", help="disable loop closure")
+    p.add_argument(
+        "--clip-model", metavar="NAME", help="open_clip model of the loop closer (loop.clip_model)"
+    )
+    p.add_argument(
+        "--clip-pretrained",
+        metavar="TAG|FILE",
+        help="its open_clip pretrained tag or a local checkpoint file (loop.clip_pretrained)",
+    )
     p.add_argument("--no-map", action="store_true", help="disable Gaussian mapping")
+    p.add_argument(
+        "--sampler",
+        choices=("random", "render"),
+        default=None,
+        help="patch centres: random (DPVO, default) or render (where the map renders worst)",
+    )
     p.add_argument("--max-frames", type=int, metavar="N", help="track at most N frames")
     p.add_argument("--stride", type=int, metavar="K", help="use every K-th frame")
     p.add_argument("--seed", type=int, help="random seed (patch sampling)")
@@ -88,6 +106,12 @@ def prepare_out_dir(out: Path, overwrite: bool) -> Path:
         raise MgslamError(f"cannot create output folder: {exc.strerror}", out) from None
     if not os.access(out, os.W_OK):
         raise MgslamError("output folder is not writable", out)
+    try:  # access() says yes to root on read-only or special file systems: try a real file
+        fd, probe = tempfile.mkstemp(dir=out, prefix=".mgslam-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise MgslamError(f"output folder is not writable: {exc.strerror}", out) from None
     return out
 
 
@@ -108,9 +132,20 @@ def main(args: argparse.Namespace) -> int:
     overrides: list = []
     cli = {
         "backend": {"kind": args.backend} if args.backend else {},
-        "flow": {"kind": args.flow} if args.flow else {},
-        "loop": {"enabled": False} if args.no_loop else {},
+        "flow": {
+            k: v for k, v in (("kind", args.flow), ("weights", args.weights)) if v is not None
+        },
+        "loop": {
+            k: v
+            for k, v in (
+                ("enabled", False if args.no_loop else None),
+                ("clip_model", args.clip_model),
+                ("clip_pretrained", args.clip_pretrained),
+            )
+            if v is not None
+        },
         "mapping": {"enabled": False} if args.no_map else {},
+        "frontend": {"sampler": args.sampler} if args.sampler else {},
         "data": {
             k: v
             for k, v in (("max_frames", args.max_frames), ("stride", args.stride))
@@ -134,20 +169,22 @@ def main(args: argparse.Namespace) -> int:
     out = prepare_out_dir(
         Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}", args.overwrite
     )
-    for section, issue in (("loop", 4), ("mapping", 5)):
-        if config[section]["enabled"]:
-            print(
-                f"note: {section} is not built yet (issue {issue}); running without it "
-                f"(--no-{'map' if section == 'mapping' else 'loop'} silences this)",
-                file=sys.stderr,
-            )
-    result = run_slam(reader, config, out, progress=not args.quiet)
+    source = {"calib": args.calib, "gt": args.gt, "dataset": args.dataset}
+    result = run_slam(reader, config, out, progress=not args.quiet, source=source)
     s = result.summary
     print(
         f"{s['frames']} frames, {s['keyframes']} keyframes, {s['fps']:.1f} frames/s, "
         f"median backend update {s['backend_update_ms']['median']:.1f} ms"
     )
+    if s.get("mapping"):
+        m = s["mapping"]
+        print(
+            f"map: {m['gaussians']} Gaussians from {m['keyframes']} keyframes, "
+            f"mapping busy {m['busy_s']:.1f} s, final refinement {m['final_s']:.1f} s"
+        )
     if s.get("ate"):
         print(f"ATE RMSE (Sim(3)): {s['ate']['ate.rmse']:.4f} m over {s['ate']['matched']} poses")
+    if config["loop"]["enabled"]:
+        print(f"loop closures: {len(s['loops'])}")
     print(f"wrote {out}")
     return 0

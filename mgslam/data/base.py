@@ -73,6 +73,7 @@ class SequenceReader(ABC):
         self.root = Path(root)
         self.width = int(width)
         self.height = int(height)
+        self.skipped: list[int] = []  # indices of corrupt frames the last iteration skipped
 
     @property
     def name(self) -> str:

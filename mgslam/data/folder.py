@@ -6,7 +6,9 @@ camera and per-frame ground truth; the dataset readers only parse their layout i
 
 from __future__ import annotations
 
+import os
 import re
+import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -167,8 +169,19 @@ class ImageListReader(DecodedReader):
         return len(self._paths)
 
     def __iter__(self) -> Iterator[Frame]:
+        """Frames in order; a corrupt or unreadable image after the first is skipped with a
+        one-line warning on stderr (its index is added to ``skipped``)."""
+        self.skipped = []
         for index, path in enumerate(self._paths):
-            yield self._frame(index, load_rgb(path), path)
+            try:
+                rgb = load_rgb(path)
+            except MgslamError as exc:
+                if index == 0:
+                    raise
+                self.skipped.append(index)
+                print(f"warning: skipping frame {index}: {exc}", file=sys.stderr)
+                continue
+            yield self._frame(index, rgb, path)
 
 
 def _numeric_stems(paths: Sequence[Path]) -> np.ndarray | None:
@@ -249,6 +262,18 @@ class ImageFolderReader(ImageListReader):
         self._setup(paths, stamps, raw, ground_truth=load_gt(gt))
 
 
+def open_capture(path: Path) -> cv2.VideoCapture:
+    """``cv2.VideoCapture`` of ``path`` without FFmpeg's and OpenCV's own log lines on stderr
+    (a broken file is reported once, by the caller)."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # read when FFmpeg is first used
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        return cv2.VideoCapture(str(path))
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+
+
 class VideoReader(DecodedReader):
     """A video file read with OpenCV; timestamps are frame index / fps (30 Hz if unknown)."""
 
@@ -267,7 +292,7 @@ class VideoReader(DecodedReader):
         if not self.root.is_file():
             raise MgslamError("no such video file", self.root)
         calib = _need_calib(calib, self.root, "a video")
-        capture = cv2.VideoCapture(str(self.root))
+        capture = open_capture(self.root)
         try:
             if not capture.isOpened():
                 raise MgslamError("cannot open video", self.root)
@@ -303,7 +328,7 @@ class VideoReader(DecodedReader):
 
     def __iter__(self) -> Iterator[Frame]:
         """Decoded frames; stops early where the container overstated its frame count."""
-        capture = cv2.VideoCapture(str(self.root))
+        capture = open_capture(self.root)
         if not capture.isOpened():
             raise MgslamError("cannot open video", self.root)
         try:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -33,9 +33,7 @@ class RandomSampler:
         self.oversample = max(1, oversample)
         self.rng = np.random.default_rng(seed)
 
-    def sample(
-        self, image: np.ndarray, count: int, pose: np.ndarray | None = None
-    ) -> np.ndarray:
+    def sample(self, image: np.ndarray, count: int, pose: np.ndarray | None = None) -> np.ndarray:
         h, w = image.shape[:2]
         b = self.border
         n = count * self.oversample
@@ -50,7 +48,22 @@ class RandomSampler:
         return np.stack([xs, ys], axis=1).astype(np.float64)
 
 
-def make_sampler(kind: str, border: int, seed: int) -> PatchSampler:
+def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> PatchSampler:
+    """``random``, or ``render`` (render-guided; needs the running ``mapper``)."""
     if kind == "random":
         return RandomSampler(border=border, seed=seed)
-    raise MgslamError(f"sampler {kind!r} is not available (known: random; render needs the mapper)")
+    if kind == "render":
+        if mapper is None:
+            raise MgslamError("sampler 'render' needs the Gaussian map (mapping.enabled true)")
+        from mgslam.mapping.render_sampler import RenderGuidedSampler
+
+        c = mapper.cfg
+        return RenderGuidedSampler(
+            mapper.render_rgb,
+            border=border,
+            seed=seed,
+            cells=(c["sampler_cells_x"], c["sampler_cells_y"]),
+            radius=c["sampler_radius"],
+            downscale=c["sampler_downscale"],
+        )
+    raise MgslamError(f"sampler {kind!r} is not available (known: random, render)")

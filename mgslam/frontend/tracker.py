@@ -461,8 +461,9 @@ class Tracker:
             guesses,
         )
         keep = result.confidence > MIN_CONFIDENCE
-        for k, p in zip(ids[keep], result.targets[keep], strict=True):
-            self._last_flow[int(k)] = p
+        if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
+            for k, p in zip(ids[keep], result.targets[keep], strict=True):
+                self._last_flow[int(k)] = p
         name = f"e{host}-{target}"
         if keep.sum() < MIN_EDGES:
             if name in self.backend.registry:

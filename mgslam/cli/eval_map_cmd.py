@@ -1,0 +1,47 @@
+"""``mgslam eval-map``: PSNR, SSIM and LPIPS of a run's map against its input frames."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from mgslam.atomic import write_json
+from mgslam.cli.render_cmd import _positive
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "eval-map",
+        help="rendering quality (PSNR, SSIM, LPIPS) of a run's map against the input frames",
+        description="Render the run's map.ply at the estimated pose of every N-th tracked frame "
+        "(keyframes and the others) and compare with the input image. LPIPS needs the lpips "
+        "package and its AlexNet weights; without them it is reported unavailable.",
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
+    p.add_argument("--every", type=_positive, default=5, metavar="N", help="every N-th frame")
+    p.add_argument("--json", metavar="FILE", help="also write the figures and per-frame rows")
+    p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    p.set_defaults(func=main)
+
+
+def _fmt(value: float | None, digits: int) -> str:
+    return "n/a" if value is None else f"{value:.{digits}f}"
+
+
+def main(args: argparse.Namespace) -> int:
+    from mgslam.mapping.evaluation import evaluate_map, load_run
+
+    run = load_run(args.run_dir)
+    result = evaluate_map(run, every=args.every, use_lpips=not args.no_lpips)
+    for name in ("all", "non_keyframes", "keyframes"):
+        g = result[name]
+        print(
+            f"{name:>13}: {g['frames']:4d} frames  PSNR {_fmt(g['psnr'], 2)} dB  "
+            f"SSIM {_fmt(g['ssim'], 4)}  LPIPS {_fmt(g['lpips'], 4)}"
+        )
+    if result["lpips_unavailable"] and not args.no_lpips:
+        print(f"LPIPS unavailable: {result['lpips_unavailable']}", file=sys.stderr)
+    if args.json:
+        write_json(args.json, result)
+    return 0

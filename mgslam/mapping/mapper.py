@@ -1,0 +1,419 @@
+"""The mapper: Gaussians from each confirmed keyframe, sliding-window training, final refinement.
+
+It runs beside tracking in a worker thread: the tracker's keyframe listener only copies what the
+mapper needs (image, patch centres and inverse depths, the backend's current keyframe poses)
+into a queue, so tracking never waits for training. When the worker falls behind it adds every
+queued keyframe and trains once on the newest window. Poses always come from the backend; a
+keyframe whose estimate changed (a loop closure) carries its Gaussians along.
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mgslam.camera import Intrinsics
+from mgslam.mapping.gaussians import GaussianMap, MapSnapshot
+from mgslam.mapping.losses import photometric_loss, psnr, scale_penalty
+from mgslam.mapping.rasterizer import RenderOutput, render
+from mgslam.mapping.seeding import grid_seeds, patch_gaussians
+
+SPLATAM_LRS = ("lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_colours")
+
+
+def scaled_intrinsics(intr: Intrinsics, factor: int) -> Intrinsics:
+    """Intrinsics of the image downscaled by an integer ``factor`` (1: unchanged)."""
+    if factor <= 1:
+        return intr
+    return intr.resized(intr.width // factor, intr.height // factor)
+
+
+def view_matrix(pose: np.ndarray) -> torch.Tensor:
+    """World-to-camera 4x4 of a camera-to-world pose."""
+    return torch.as_tensor(np.linalg.inv(np.asarray(pose, dtype=np.float64)), dtype=torch.float32)
+
+
+def render_snapshot(
+    snap: MapSnapshot, pose: np.ndarray, intr: Intrinsics, background: torch.Tensor | None = None
+) -> RenderOutput:
+    """Render a map snapshot at camera-to-world ``pose`` (no gradients)."""
+    with torch.no_grad():
+        return render(
+            snap.means, snap.quats, snap.scales, snap.opacities, snap.colours,
+            view_matrix(pose), torch.as_tensor(intr.K, dtype=torch.float32),
+            intr.width, intr.height, background,
+        )  # fmt: skip
+
+
+@dataclass
+class _Job:
+    frame: int
+    timestamp: float
+    image: np.ndarray  # RGB uint8
+    centres: np.ndarray  # (n, 2) patch centres
+    inv_depths: np.ndarray  # (n,)
+    poses: dict[int, np.ndarray]  # current estimates of every keyframe so far, this one included
+
+
+@dataclass
+class _View:
+    frame: int
+    timestamp: float
+    images: dict[int, torch.Tensor]  # downscale factor -> (H, W, 3) float in [0, 1]
+    patch_xy: np.ndarray
+    patch_depth: np.ndarray  # z-depth of its patches (camera frame)
+
+
+@dataclass
+class MapperStats:
+    keyframes: int = 0
+    gaussians: int = 0
+    patch_gaussians: int = 0
+    seed_gaussians: int = 0
+    pruned: int = 0
+    window_updates: int = 0
+    window_steps: int = 0
+    merged_jobs: int = 0
+    moved_by_pose_updates: int = 0
+    max_queue: int = 0
+    busy_s: float = 0.0
+    final_s: float = 0.0
+    final_steps: int = 0
+    keyframe_psnr: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Mapper:
+    """Builds and trains the Gaussian map from confirmed keyframes (see module docstring)."""
+
+    def __init__(
+        self,
+        config: Mapping[str, Any],
+        intrinsics: Intrinsics,
+        threaded: bool = True,
+        seed: int = 0,
+    ):
+        self.cfg = dict(config)
+        self.intr = intrinsics
+        self.rng = np.random.default_rng(seed)
+        self.map = GaussianMap({})
+        self.views: list[_View] = []
+        self.poses: dict[int, np.ndarray] = {}
+        self.scene_depth: float | None = None
+        self.stats = MapperStats()
+        self.background = torch.zeros(3)
+        self._lock = threading.Lock()
+        self._queue: queue.Queue[_Job | None] = queue.Queue()
+        self._error: BaseException | None = None
+        self._submitted: list[int] = []  # keyframes handed over (touched by the caller only)
+        self._thread: threading.Thread | None = None
+        if threaded:
+            self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
+            self._thread.start()
+
+    # input ------------------------------------------------------------------------------------
+    def listener(self, tracker: Any, keyframe: Any) -> None:
+        """A tracker keyframe listener: copy what the mapper needs and return at once."""
+        ids = np.asarray(keyframe.patches, dtype=np.int64)
+        self._submitted.append(keyframe.frame)
+        frames = sorted(set(self._submitted) & set(tracker.graph.frames))
+        self.submit(
+            keyframe.frame,
+            keyframe.timestamp,
+            keyframe.image,
+            tracker.graph.centre[ids].copy(),
+            tracker.backend.depths(ids),
+            tracker.keyframe_poses(frames),
+        )
+
+    def submit(
+        self,
+        frame: int,
+        timestamp: float,
+        image: np.ndarray,
+        centres: np.ndarray,
+        inv_depths: np.ndarray,
+        poses: Mapping[int, np.ndarray],
+    ) -> None:
+        """Queue a keyframe (``poses``: current camera-to-world estimates, this one included)."""
+        self._raise_worker_error()
+        job = _Job(
+            frame,
+            timestamp,
+            np.asarray(image),
+            np.asarray(centres, dtype=np.float64),
+            np.asarray(inv_depths, dtype=np.float64),
+            {k: np.asarray(v) for k, v in poses.items()},
+        )
+        if self._thread is None:
+            self._process([job])
+        else:
+            self._queue.put(job)
+            self.stats.max_queue = max(self.stats.max_queue, self._queue.qsize())
+
+    def finish(self, poses: Mapping[int, np.ndarray] | None = None, progress: bool = False) -> None:
+        """Wait for the queue, take the final poses, refine over all keyframes, prune."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+        self._raise_worker_error()
+        if poses:
+            self._update_poses(poses)
+        self.refine(self.cfg["final_iterations"], progress=progress)
+
+    # rendering --------------------------------------------------------------------------------
+    def snapshot(self) -> MapSnapshot:
+        with self._lock:
+            return self.map.snapshot()
+
+    def render(self, pose: np.ndarray, downscale: int = 1) -> RenderOutput | None:
+        """Render the current map at ``pose`` (thread-safe); None while the map is empty."""
+        snap = self.snapshot()
+        if len(snap) == 0:
+            return None
+        return render_snapshot(snap, pose, scaled_intrinsics(self.intr, downscale), self.background)
+
+    def render_rgb(self, pose: np.ndarray, downscale: int = 1) -> np.ndarray | None:
+        """The rendered RGB (H, W, 3) float in [0, 1] as numpy, for the render-guided sampler."""
+        out = self.render(pose, downscale)
+        return None if out is None else out.rgb.clamp(0, 1).numpy()
+
+    def save(self, path: str) -> None:
+        with self._lock:
+            self.map.save_ply(path)
+
+    def summary(self) -> dict[str, Any]:
+        s = self.stats
+        s.gaussians = len(self.map)
+        s.keyframes = len(self.views)
+        out = {k: v for k, v in s.__dict__.items() if k != "extra"}
+        out.update(s.extra)
+        return out
+
+    # worker -----------------------------------------------------------------------------------
+    def _raise_worker_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise RuntimeError(f"mapping failed: {error!r}") from error
+
+    def _worker(self) -> None:
+        while True:
+            job = self._queue.get()
+            jobs = [job]
+            while not self._queue.empty() and jobs[-1] is not None:
+                jobs.append(self._queue.get())
+            stop = jobs[-1] is None
+            jobs = [j for j in jobs if j is not None]
+            try:
+                if jobs:
+                    self._process(jobs)
+            except BaseException as exc:  # reported by submit/finish in the caller's thread
+                self._error = exc
+                return
+            if stop:
+                return
+
+    def _process(self, jobs: list[_Job]) -> None:
+        t = time.perf_counter()
+        self.stats.merged_jobs += len(jobs) - 1
+        for job in jobs:
+            self._update_poses(job.poses)
+            self._add_keyframe(job)
+        self._train_window()
+        self.stats.busy_s += time.perf_counter() - t
+
+    def _update_poses(self, poses: Mapping[int, np.ndarray]) -> None:
+        with self._lock:
+            self.stats.moved_by_pose_updates += self.map.follow_poses(self.poses, poses)
+        self.poses.update({k: np.asarray(v, dtype=np.float64) for k, v in poses.items()})
+
+    def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
+        out = {}
+        for f in {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}:
+            intr = scaled_intrinsics(self.intr, f)
+            img = (
+                image
+                if f <= 1
+                else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+            )
+            out[f] = torch.as_tensor(img, dtype=torch.float32) / 255.0
+        return out
+
+    def _add_keyframe(self, job: _Job) -> None:
+        pose = self.poses[job.frame]
+        ok = np.isfinite(job.inv_depths) & (job.inv_depths > 1e-6)
+        if self.scene_depth is None and ok.any():
+            self.scene_depth = float(np.median(1.0 / job.inv_depths[ok]))
+            self._set_learning_rates()
+        view = _View(
+            job.frame,
+            job.timestamp,
+            self._images(job.image),
+            job.centres[ok],
+            1.0 / job.inv_depths[ok],
+        )
+        means, scales, colours = patch_gaussians(
+            job.centres, job.inv_depths, pose, self.intr, job.image
+        )
+        seeds = self._grid_seeds(job, view, pose)
+        with self._lock:
+            self.map.add(means, scales, colours, job.frame)
+            self.map.add(*seeds, job.frame)
+        self.stats.patch_gaussians += len(means)
+        self.stats.seed_gaussians += len(seeds[0])
+        self.views.append(view)
+
+    def _grid_seeds(self, job: _Job, view: _View, pose: np.ndarray) -> tuple:
+        stride = int(self.cfg["seed_stride"])
+        empty = (torch.zeros(0, 3),) * 3
+        if stride <= 0:
+            return empty
+        h, w = self.intr.height, self.intr.width
+        wanted = np.ones((h, w), dtype=bool)
+        if len(self.map):
+            out = render_snapshot(self.snapshot(), pose, self.intr, self.background)
+            err = (out.rgb - view.images[1]).abs().mean(-1)
+            wanted = (out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])
+            wanted = wanted.numpy()
+        xy, depth = self._depth_samples(view, pose)
+        return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride)
+
+    def _depth_samples(self, view: _View, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels and depths of this keyframe's patches and of recent keyframes' patches."""
+        xy, depth = [view.patch_xy], [view.patch_depth]
+        world_to_cam = np.linalg.inv(pose)
+        for other in self.views[-int(self.cfg["window"]) :]:
+            p = self.poses[other.frame]
+            cam = np.stack(
+                [(other.patch_xy[:, 0] - self.intr.cx) / self.intr.fx * other.patch_depth,
+                 (other.patch_xy[:, 1] - self.intr.cy) / self.intr.fy * other.patch_depth,
+                 other.patch_depth], axis=1,
+            )  # fmt: skip
+            world = cam @ p[:3, :3].T + p[:3, 3]
+            here = world @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+            z = here[:, 2]
+            front = z > 1e-3
+            u = self.intr.fx * here[front, 0] / z[front] + self.intr.cx
+            v = self.intr.fy * here[front, 1] / z[front] + self.intr.cy
+            inside = (u >= 0) & (u <= self.intr.width - 1) & (v >= 0) & (v <= self.intr.height - 1)
+            xy.append(np.stack([u[inside], v[inside]], axis=1))
+            depth.append(z[front][inside])
+        return np.concatenate(xy), np.concatenate(depth)
+
+    def _set_learning_rates(self) -> None:
+        c = self.cfg
+        self.map.lrs = {
+            "means": c["lr_means"] * (self.scene_depth or 1.0),  # relative to the scene depth
+            "quats": c["lr_quats"],
+            "log_scales": c["lr_scales"],
+            "opacity_logits": c["lr_opacity"],
+            "colours": c["lr_colours"],
+        }
+
+    # training ---------------------------------------------------------------------------------
+    def _train_window(self) -> None:
+        window = self.views[-int(self.cfg["window"]) :]
+        steps = int(self.cfg["iterations"])
+        if not window or steps <= 0:
+            return
+        self._optimize(window, steps, int(self.cfg["train_downscale"]))
+        self.stats.window_updates += 1
+        self.stats.window_steps += steps
+
+    def refine(self, iterations: int, progress: bool = False) -> None:
+        """Final refinement: ``iterations`` steps over random keyframes of the whole map."""
+        if not self.views or iterations <= 0:
+            return
+        t = time.perf_counter()
+        self._optimize(self.views, iterations, int(self.cfg["final_downscale"]), progress)
+        self.stats.final_s += time.perf_counter() - t
+        self.stats.final_steps += iterations
+        self.stats.keyframe_psnr = self.keyframe_psnr()
+
+    def _optimize(
+        self, views: list[_View], steps: int, downscale: int, progress: bool = False
+    ) -> None:
+        intr = scaled_intrinsics(self.intr, downscale)
+        K = torch.as_tensor(intr.K, dtype=torch.float32)  # noqa: N806
+        c = self.cfg
+        unit = self.scene_depth or 1.0
+        order: list[int] = []
+        bar = tqdm(
+            total=steps, desc="map refinement", unit="step", disable=not progress, file=sys.stderr
+        )
+        for _ in range(steps):
+            if not order:
+                order = list(self.rng.permutation(len(views)))
+            view = views[order.pop()]
+            if len(self.map) == 0:
+                break
+            params = self.map.leaves()
+            act = self.map.activated(params)
+            out = render(
+                **act,
+                viewmat=view_matrix(self.poses[view.frame]),
+                K=K,
+                width=intr.width,
+                height=intr.height,
+                background=self.background,
+            )
+            loss = photometric_loss(out.rgb, view.images[downscale], c["ssim_weight"])
+            loss = loss + c["scale_weight"] * scale_penalty(
+                act["scales"], c["scale_threshold"] * unit, unit
+            )
+            loss.backward()
+            with self._lock:
+                self.map.step()
+            bar.update(1)
+        bar.close()
+        with self._lock:
+            self.stats.pruned += self.map.prune(c["prune_opacity"])
+
+    def keyframe_psnr(self, downscale: int | None = None) -> float | None:
+        """Mean PSNR of the map rendered at the keyframes it was trained on."""
+        if not self.views or len(self.map) == 0:
+            return None
+        f = int(self.cfg["final_downscale"]) if downscale is None else downscale
+        snap = self.snapshot()
+        intr = scaled_intrinsics(self.intr, f)
+        values = []
+        for view in self.views:
+            out = render_snapshot(snap, self.poses[view.frame], intr, self.background)
+            values.append(psnr(out.rgb.clamp(0, 1), view.images[f]))
+        return float(np.mean(values))
+
+
+MAP_NAME = "map.ply"
+
+
+def finish_map(
+    mapper: Mapper, tracker: Any, out_dir: Any, refine: bool = True, progress: bool = False
+) -> dict[str, Any]:
+    """End of tracking: final poses, final refinement, ``map.ply``; returns the mapping stats.
+
+    Call after ``tracker.finish()`` (and the loop closer's last optimization).
+    """
+    from pathlib import Path
+
+    t = time.perf_counter()
+    poses = tracker.keyframe_poses(sorted(set(mapper._submitted) & set(tracker.graph.frames)))
+    if not refine:
+        mapper.cfg["final_iterations"] = 0
+    mapper.finish(poses if tracker.initialized else None, progress=progress)
+    stats = mapper.summary()
+    stats["finish_s"] = time.perf_counter() - t
+    if len(mapper.map):
+        mapper.save(str(Path(out_dir) / MAP_NAME))
+        stats["map"] = MAP_NAME
+    return stats

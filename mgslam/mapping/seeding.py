@@ -1,0 +1,107 @@
+"""New Gaussians from a keyframe: its patch centres (the paper's rule) and extra grid seeds.
+
+Patch Gaussians: the centre (x, y) with inverse depth d^-1 back-projects to
+mu = R [(x - cx) / (d^-1 fx), (y - cy) / (d^-1 fy), 1 / d^-1] + t; scales (z/fx, z/fy,
+2z/(fx+fy)) with z the depth make the Gaussian one pixel wide in its keyframe; colour of the
+centre pixel. Grid seeds (an addition: 96 patches per keyframe leave most pixels empty) sit on
+a regular pixel grid where the map renders badly, at a depth interpolated (in inverse depth,
+piecewise linearly; nearest outside the samples' hull) from the tracked patches visible there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+
+from mgslam.camera import Intrinsics
+
+
+def _colour_at(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    ij = np.round(xy).astype(int)
+    ij[:, 0] = np.clip(ij[:, 0], 0, image.shape[1] - 1)
+    ij[:, 1] = np.clip(ij[:, 1], 0, image.shape[0] - 1)
+    return image[ij[:, 1], ij[:, 0]].astype(np.float32) / 255.0
+
+
+def back_project(
+    xy: np.ndarray, depth: np.ndarray, pose: np.ndarray, intr: Intrinsics
+) -> np.ndarray:
+    """World points (n, 3) of pixels ``xy`` at z-depths ``depth`` seen from camera-to-world
+    ``pose``."""
+    cam = np.stack(
+        [(xy[:, 0] - intr.cx) / intr.fx * depth, (xy[:, 1] - intr.cy) / intr.fy * depth, depth],
+        axis=1,
+    )
+    return cam @ pose[:3, :3].T + pose[:3, 3]
+
+
+def pixel_scales(depth: np.ndarray, intr: Intrinsics, pixels: float = 1.0) -> np.ndarray:
+    """The paper's scales (z/fx, z/fy, 2z/(fx+fy)), times ``pixels``."""
+    return pixels * np.stack(
+        [depth / intr.fx, depth / intr.fy, 2 * depth / (intr.fx + intr.fy)], axis=1
+    )
+
+
+def patch_gaussians(
+    centres: np.ndarray,
+    inv_depths: np.ndarray,
+    pose: np.ndarray,
+    intr: Intrinsics,
+    image: np.ndarray,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(means, scales, colours) of the Gaussians of a keyframe's patches with positive depth."""
+    ok = np.isfinite(inv_depths) & (inv_depths > 1e-6)
+    depth = 1.0 / inv_depths[ok]
+    xy = centres[ok]
+    return (
+        torch.as_tensor(back_project(xy, depth, pose, intr), dtype=torch.float32),
+        torch.as_tensor(pixel_scales(depth, intr), dtype=torch.float32),
+        torch.as_tensor(_colour_at(image, xy)),
+    )
+
+
+def interpolate_depth(
+    sample_xy: np.ndarray, sample_depth: np.ndarray, query_xy: np.ndarray
+) -> np.ndarray:
+    """Depth at ``query_xy`` from scattered samples, linear in inverse depth."""
+    inv = 1.0 / sample_depth
+    if len(sample_xy) >= 4:
+        try:
+            linear = LinearNDInterpolator(sample_xy, inv)(query_xy)
+        except Exception:  # degenerate (collinear) samples
+            linear = np.full(len(query_xy), np.nan)
+    else:
+        linear = np.full(len(query_xy), np.nan)
+    missing = ~np.isfinite(linear)
+    if missing.any():
+        linear[missing] = NearestNDInterpolator(sample_xy, inv)(query_xy[missing])
+    return 1.0 / np.maximum(linear, 1e-6)
+
+
+def grid_seeds(
+    image: np.ndarray,
+    pose: np.ndarray,
+    intr: Intrinsics,
+    sample_xy: np.ndarray,
+    sample_depth: np.ndarray,
+    wanted: np.ndarray,
+    stride: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gaussians on the ``stride``-pixel grid where ``wanted`` (H, W bool) holds.
+
+    Each is ``0.6 stride`` pixels wide so neighbours overlap; colour is the pixel's.
+    """
+    h, w = wanted.shape
+    ys, xs = np.mgrid[stride // 2 : h : stride, stride // 2 : w : stride]
+    sel = wanted[ys, xs]
+    xy = np.stack([xs[sel], ys[sel]], axis=1).astype(np.float64)
+    empty = (torch.zeros(0, 3),) * 3
+    if len(xy) == 0 or len(sample_xy) == 0:
+        return empty
+    depth = interpolate_depth(sample_xy, sample_depth, xy)
+    return (
+        torch.as_tensor(back_project(xy, depth, pose, intr), dtype=torch.float32),
+        torch.as_tensor(pixel_scales(depth, intr, 0.6 * stride), dtype=torch.float32),
+        torch.as_tensor(_colour_at(image, xy)),
+    )

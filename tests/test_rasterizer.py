@@ -1,0 +1,127 @@
+"""The torch Gaussian rasterizer against the brute-force per-pixel reference."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mgslam.mapping.rasterizer import gsplat_available, project_gaussians, render
+from mgslam.mapping.reference import render_reference
+
+W, H = 40, 30
+
+
+def _scene(n: int = 40, seed: int = 0) -> dict:
+    dtype = torch.float64
+    g = torch.Generator().manual_seed(seed)
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * 0.5
+    means[:, 2] += 3.0
+    return {
+        "means": means,
+        "quats": torch.randn(n, 4, generator=g, dtype=dtype),
+        "scales": torch.rand(n, 3, generator=g, dtype=dtype) * 0.2 + 0.02,
+        "opacities": torch.rand(n, generator=g, dtype=dtype) * 0.9 + 0.05,
+        "colours": torch.rand(n, 3, generator=g, dtype=dtype),
+        "background": torch.tensor([0.1, 0.2, 0.3], dtype=dtype),
+    }
+
+
+def _camera(dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    K = torch.tensor([[40.0, 0, 19.5], [0, 40.0, 14.5], [0, 0, 1]], dtype=dtype)  # noqa: N806
+    view = torch.eye(4, dtype=dtype)
+    view[:3, 3] = torch.tensor([0.05, -0.1, 0.2], dtype=dtype)
+    return view, K
+
+
+def _run(fn, scene: dict, **kw) -> tuple:
+    params = {k: v.clone().requires_grad_(True) for k, v in scene.items()}
+    view, K = _camera(scene["means"].dtype)  # noqa: N806
+    out = fn(
+        params["means"], params["quats"], params["scales"], params["opacities"],
+        params["colours"], view, K, W, H, params["background"], **kw,
+    )  # fmt: skip
+    g = torch.Generator().manual_seed(1)
+    loss = (
+        (out.rgb * torch.randn(out.rgb.shape, generator=g, dtype=out.rgb.dtype)).sum()
+        + 0.1 * (out.depth * torch.randn(out.depth.shape, generator=g, dtype=out.rgb.dtype)).sum()
+        + (out.alpha * torch.randn(out.alpha.shape, generator=g, dtype=out.rgb.dtype)).sum()
+    )
+    loss.backward()
+    return out, {k: p.grad for k, p in params.items()}
+
+
+@pytest.mark.parametrize("tile", [4, 8, 16])
+def test_forward_and_gradients_match_reference(tile: int) -> None:
+    scene = _scene()
+    out, grads = _run(lambda *a: render(*a, tile_size=tile), scene)
+    ref, ref_grads = _run(render_reference, scene)
+    assert out.alpha.max() > 0.5  # the scene covers the image
+    for a, b in zip(out, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+    for k in grads:
+        assert ref_grads[k].abs().max() > 0, k
+        torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-7, atol=1e-8, msg=k)
+
+
+def test_float32_close_to_reference() -> None:
+    # single precision on both sides: the 1/255 cut and 0.99 clamp must flip alike
+    scene = {k: v.float() for k, v in _scene().items()}
+    out, grads = _run(render, scene)
+    ref, ref_grads = _run(render_reference, scene)
+    torch.testing.assert_close(out.rgb, ref.rgb, rtol=0, atol=1e-5)
+    for k in grads:
+        scale = ref_grads[k].abs().max()
+        assert (grads[k] - ref_grads[k]).abs().max() < 1e-4 * scale, k
+
+
+def test_single_gaussian_centre_and_culling() -> None:
+    dtype = torch.float64
+    view, K = _camera(dtype)  # noqa: N806
+    view = torch.eye(4, dtype=dtype)
+    means = torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, -2.0]], dtype=dtype)  # one behind
+    quats = torch.tensor([[1.0, 0, 0, 0]] * 2, dtype=dtype)
+    scales = torch.full((2, 3), 0.05, dtype=dtype)
+    opac = torch.tensor([0.6, 0.9], dtype=dtype)
+    cols = torch.tensor([[1.0, 0.5, 0.25], [0.0, 1.0, 0.0]], dtype=dtype)
+    K[0, 2], K[1, 2] = 20.0, 15.0  # the mean projects onto pixel (20, 15)
+    out = render(means, quats, scales, opac, cols, view, K, W, H)
+    assert out.alpha[15, 20].item() == pytest.approx(0.6)
+    assert out.rgb[15, 20].tolist() == pytest.approx([0.6, 0.3, 0.15])
+    assert out.depth[15, 20].item() == pytest.approx(2.0)
+    proj = project_gaussians(means, quats, scales, view, K, W, H)
+    assert proj.visible.tolist() == [True, False]
+    # 2D covariance: (f s / z)^2 + 0.3 low-pass
+    assert proj.cov2d[0, 0].item() == pytest.approx((40 * 0.05 / 2) ** 2 + 0.3)
+    far = render(
+        means[1:],
+        quats[1:],
+        scales[1:],
+        opac[1:],
+        cols[1:],
+        view,
+        K,
+        W,
+        H,
+        torch.tensor([0.2, 0.3, 0.4], dtype=dtype),
+    )
+    assert far.alpha.abs().max() == 0
+    assert far.rgb[0, 0].tolist() == pytest.approx([0.2, 0.3, 0.4])
+
+
+@pytest.mark.skipif(not gsplat_available(), reason="gsplat with CUDA is not available")
+def test_gsplat_path_agrees_with_torch() -> None:  # pragma: no cover - needs a GPU
+    scene = {k: v.float() for k, v in _scene().items()}
+    view, K = _camera(torch.float32)  # noqa: N806
+    args = [scene[k] for k in ("means", "quats", "scales", "opacities", "colours")]
+    cpu = render(*args, view, K, W, H, scene["background"], backend="torch")
+    gpu = render(
+        *[a.cuda() for a in args],
+        view.cuda(),
+        K.cuda(),
+        W,
+        H,
+        scene["background"].cuda(),
+        backend="gsplat",
+    )
+    torch.testing.assert_close(gpu.rgb.cpu(), cpu.rgb, rtol=0, atol=2e-3)
+    torch.testing.assert_close(gpu.alpha.cpu(), cpu.alpha, rtol=0, atol=2e-3)
