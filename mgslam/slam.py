@@ -7,7 +7,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,7 @@ from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory, write_tum
 from mgslam.frontend.flow import make_flow
 from mgslam.frontend.sampler import make_sampler
-from mgslam.frontend.tracker import Tracker
+from mgslam.frontend.tracker import KeyframeListener, Tracker
 
 CHECKPOINT_FRAMES = 100  # the trajectory so far is rewritten every this many frames
 
@@ -64,11 +64,13 @@ def run_slam(
     out_dir: Path,
     progress: bool = True,
     source: dict[str, Any] | None = None,
+    listeners: Sequence[KeyframeListener] = (),
 ) -> RunResult:
     """Track ``reader``'s frames with the configured backend and write the run folder.
 
     ``source`` (e.g. the calibration and ground-truth files given) is recorded with the input in
-    the summary, so ``mgslam render`` and ``eval-map`` can open the frames again.
+    the summary, so ``mgslam render`` and ``eval-map`` can open the frames again. ``listeners``
+    are called with every confirmed keyframe (a live viewer, for example).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     data, front, back = config["data"], config["frontend"], config["backend"]
@@ -97,6 +99,7 @@ def run_slam(
 
         closer = LoopCloser(config["loop"], reader.intrinsics)
         tracker.keyframe_listeners.append(closer.on_keyframe)
+    tracker.keyframe_listeners.extend(listeners)
     _pin_threads_and_seed(config["run"]["threads"], config["run"]["seed"])
     total = len(reader)
     expected = len(range(0, total, max(data["stride"], 1)))

@@ -64,7 +64,16 @@ def _config(backend: str, relinearize_skip: int = 10):
 @pytest.fixture(scope="module")
 def isam2_run(loop_frames: FrameList, tmp_path_factory: pytest.TempPathFactory):
     out = tmp_path_factory.mktemp("isam2")
-    return run_slam(loop_frames, _config("isam2"), out, progress=False)
+    seen: list[int] = []
+    result = run_slam(
+        loop_frames,
+        _config("isam2"),
+        out,
+        progress=False,
+        listeners=[lambda tracker, keyframe: seen.append(keyframe.frame)],
+    )
+    result.summary["listened"] = seen
+    return result
 
 
 def test_isam2_tracks_the_loop_start(isam2_run, loop_frames: FrameList) -> None:
@@ -73,6 +82,10 @@ def test_isam2_tracks_the_loop_start(isam2_run, loop_frames: FrameList) -> None:
     # every frame from initialization on has a pose; keyframes are a subset
     assert len(traj) >= FRAMES - 10
     assert 2 <= len(isam2_run.keyframes) < len(traj)
+    # every keyframe reached the keyframe listeners once, in order
+    np.testing.assert_allclose(
+        loop_frames.gt.timestamps[isam2_run.summary["listened"]], isam2_run.keyframes.timestamps
+    )
     result = ate(loop_frames.gt, traj, "sim3", 0.01)
     path = loop_frames.gt.subset(np.arange(FRAMES)).path_length()
     assert result.rmse < 0.02 * path, (result.rmse, path)

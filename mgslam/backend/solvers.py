@@ -193,6 +193,7 @@ class ISAM2Backend(GraphBackend):
         params.relinearizeSkip = self.relinearize_skip
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
+        self._batches_relinearized = 0  # scheduled since the last update
 
     def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
         keys = (X(batch.host), X(batch.target), D(batch.host))
@@ -241,6 +242,7 @@ class ISAM2Backend(GraphBackend):
                 continue
             self.registry.relinearize(name, [self._edge_factor(batch)])
             count += 1
+        self._batches_relinearized += count
         return count
 
     def freeze(self, name: str) -> None:
@@ -250,7 +252,8 @@ class ISAM2Backend(GraphBackend):
             self.registry.relinearize(name, [self._edge_factor(batch)])
         super().freeze(name)
 
-    def _isam_update(self) -> gtsam.ISAM2Result:
+    def _isam_update(self) -> tuple[gtsam.ISAM2Result, int, int]:
+        """One ISAM2 update with the pending changes; also the factors added and removed."""
         new_factors, remove = self.registry.pending()
         try:
             result = self.isam.update(new_factors, self._new_values, remove)
@@ -259,25 +262,29 @@ class ISAM2Backend(GraphBackend):
         self.registry.commit(list(result.getNewFactorsIndices()))
         self._new_values = gtsam.Values()
         self.estimate = self.isam.calculateEstimate()
-        return result
+        return result, new_factors.size(), len(remove)
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:
+        """Solve with the pending changes, then up to ``extra_iterations`` rounds of
+        relinearizing moved window and loop batches and solving again."""
         start = time.perf_counter()
-        new_factors, remove = self.registry.pending()
-        added, removed = new_factors.size(), len(remove)
-        result = self._isam_update()
+        result, added, removed = self._isam_update()
         relinearized, cliques = result.getVariablesRelinearized(), result.getCliques()
-        batches = 0
         for _ in range(extra_iterations):
-            count = self.relinearize([BatchKind.WINDOW, BatchKind.LOOP])
-            if count == 0:
+            if self.relinearize([BatchKind.WINDOW, BatchKind.LOOP]) == 0:
                 break
-            batches += count
-            result = self._isam_update()
+            result, more_added, more_removed = self._isam_update()
+            added, removed = added + more_added, removed + more_removed
             relinearized += result.getVariablesRelinearized()
         stats = UpdateStats(
-            time.perf_counter() - start, added, removed, relinearized, cliques, batches
+            time.perf_counter() - start,
+            added,
+            removed,
+            relinearized,
+            cliques,
+            self._batches_relinearized,
         )
+        self._batches_relinearized = 0
         self.history.append(stats)
         return stats
 

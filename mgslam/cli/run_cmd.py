@@ -91,6 +91,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stride", type=int, metavar="K", help="use every K-th frame")
     p.add_argument("--seed", type=int, help="random seed (patch sampling)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="show keyframes, trajectory and patch points live in rerun (the view extra)",
+    )
     p.set_defaults(func=main)
 
 
@@ -170,7 +175,16 @@ def main(args: argparse.Namespace) -> int:
         Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}", args.overwrite
     )
     source = {"calib": args.calib, "gt": args.gt, "dataset": args.dataset}
-    result = run_slam(reader, config, out, progress=not args.quiet, source=source)
+    listeners = []
+    if args.view:
+        from mgslam.inspect.view import LiveView, import_rerun
+
+        recording = import_rerun().RecordingStream("mgslam")
+        recording.spawn()
+        listeners.append(LiveView(recording))
+    result = run_slam(
+        reader, config, out, progress=not args.quiet, source=source, listeners=listeners
+    )
     s = result.summary
     print(
         f"{s['frames']} frames, {s['keyframes']} keyframes, {s['fps']:.1f} frames/s, "
