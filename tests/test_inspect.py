@@ -15,9 +15,9 @@ from mgslam.backend.snapshot import SNAPSHOT_VERSION, load_snapshot
 from mgslam.cli.main import main
 from mgslam.config import load_config
 from mgslam.data.frame import Frame
+from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
 from mgslam.inspect.dot import graph_dot
 from mgslam.inspect.graph import GraphSnapshot
 from mgslam.inspect.plots import hessian_blocks, variable_order
@@ -25,28 +25,6 @@ from mgslam.inspect.rebuild import edge_residuals, rebuilt_errors
 from mgslam.slam import run_slam
 
 FRAMES = 20
-
-
-class FrameList:
-    """Rendered frames whose images also lie on disk (the run records their paths)."""
-
-    kind = "synthetic"
-    name = "synthetic-inspect"
-    root = Path("synthetic-inspect")
-
-    def __init__(self, frames: list[Frame], gt: Trajectory):
-        self.frames = frames
-        self.gt = gt
-        self.intrinsics = frames[0].intrinsics
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self):
-        return iter(self.frames)
-
-    def ground_truth(self) -> Trajectory:
-        return self.gt
 
 
 @functools.cache
@@ -68,7 +46,7 @@ def _synthetic_run(base: Path) -> Path:
         overrides=[{"loop": {"enabled": False}, "mapping": {"enabled": False}}],
     )
     out = base / "run"
-    run_slam(FrameList(frames, path), config, out, progress=False)
+    run_slam(FrameList(frames, path, "synthetic-inspect"), config, out, progress=False)
     return out
 
 

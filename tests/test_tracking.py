@@ -11,36 +11,15 @@ from mgslam.backend.snapshot import load_snapshot
 from mgslam.config import load_config
 from mgslam.data.detect import open_sequence
 from mgslam.data.frame import Frame
+from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.eval.metrics import ate
-from mgslam.eval.trajectory import Trajectory, read_tum
+from mgslam.eval.trajectory import read_tum
 from mgslam.slam import run_slam
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FRAMES = 30
 TRACKING_ONLY = {"loop": {"enabled": False}, "mapping": {"enabled": False}}
-
-
-class FrameList:
-    """A minimal in-memory reader of rendered frames."""
-
-    kind = "synthetic"
-    name = "synthetic-test"
-    root = Path("synthetic-test")
-
-    def __init__(self, frames: list[Frame], gt: Trajectory):
-        self.frames = frames
-        self.gt = gt
-        self.intrinsics = frames[0].intrinsics
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self):
-        return iter(self.frames)
-
-    def ground_truth(self) -> Trajectory:
-        return self.gt
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +32,7 @@ def loop_frames() -> FrameList:
         Frame(i, float(t), render_view(scene, pose, intrinsics)[0], intrinsics, pose)
         for i, (t, pose) in enumerate(zip(path.timestamps, path.poses, strict=True))
     ]
-    return FrameList(frames, path)
+    return FrameList(frames, path, "synthetic-test")
 
 
 def _config(backend: str, relinearize_skip: int = 10):
@@ -107,7 +86,7 @@ def test_run_folder_contents(isam2_run) -> None:
 
 
 def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path) -> None:
-    short = FrameList(loop_frames.frames[:20], loop_frames.gt)
+    short = FrameList(loop_frames.frames[:20], loop_frames.gt, "synthetic-test")
     batch = run_slam(short, _config("batch"), tmp_path / "batch", progress=False)
     # the oracle comparison relinearizes at every update, so both solvers converge on the graph
     isam = run_slam(short, _config("isam2", 1), tmp_path / "isam", progress=False)

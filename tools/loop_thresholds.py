@@ -32,6 +32,7 @@ import numpy as np
 from mgslam.camera import Intrinsics
 from mgslam.config import load_config
 from mgslam.data.frame import Frame
+from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory
@@ -172,28 +173,6 @@ def make_embedders(which: str) -> list[ImageEmbedder]:
     return embedders
 
 
-class FrameList:
-    """An in-memory sequence reader for run_slam."""
-
-    kind = "synthetic"
-    root = Path("synthetic-revisit")
-
-    def __init__(self, name: str, frames: list[Frame], gt: Trajectory):
-        self.name = name
-        self.frames = frames
-        self.gt = gt
-        self.intrinsics = frames[0].intrinsics
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self):
-        return iter(self.frames)
-
-    def ground_truth(self) -> Trajectory:
-        return self.gt
-
-
 def ate_experiment(
     poses: np.ndarray,
     images: list[np.ndarray],
@@ -216,7 +195,7 @@ def ate_experiment(
         )
         with tempfile.TemporaryDirectory() as out:
             started = time.perf_counter()
-            summary = run_slam(FrameList("revisit", frames, gt), config, Path(out)).summary
+            summary = run_slam(FrameList(frames, gt, "revisit"), config, Path(out)).summary
         ate = (summary.get("ate") or {}).get("ate.rmse", float("nan"))
         results[loop] = ate
         print(

@@ -32,6 +32,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mgslam.data.memory import FrameList
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared" / "data"
 EUROC_MICRO = SHARED / "euroc_v101_micro"
@@ -568,30 +570,6 @@ def check_corrupt_frame_skipped(inputs: Inputs) -> Result:
 
 
 # ----------------------------------------------------------------------------- tracking
-
-
-class FrameList:
-    """An in-memory reader over rendered frames."""
-
-    kind = "synthetic"
-
-    def __init__(self, frames: list, gt: Any, name: str = "synthetic"):
-        self.frames = frames
-        self.gt = gt
-        self.name = name
-        self.root = Path(name)
-        self.intrinsics = frames[0].intrinsics
-        self.width, self.height = self.intrinsics.width, self.intrinsics.height
-        self.skipped: list[int] = []
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    def __iter__(self) -> Iterator:
-        return iter(self.frames)
-
-    def ground_truth(self) -> Any:
-        return self.gt
 
 
 def tracking_config(**sections: dict[str, Any]) -> Any:
