@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from mgslam.cli.arguments import positive_int
 from mgslam.eval.align import ALIGN_MODES
 from mgslam.eval.metrics import evaluate_files, format_figures
 
@@ -16,16 +17,6 @@ def _non_negative_seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (value >= 0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"must be a non-negative number of seconds: {text!r}")
-    return value
-
-
-def _positive_frames(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1: {text!r}")
     return value
 
 
@@ -59,7 +50,7 @@ def register(subparsers: Any) -> None:
     )
     parser.add_argument(
         "--delta",
-        type=_positive_frames,
+        type=positive_int,
         default=1,
         metavar="N",
         help="RPE pose pairs are N associated frames apart (default: %(default)s)",

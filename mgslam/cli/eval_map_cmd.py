@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from mgslam.atomic import write_json
-from mgslam.cli.render_cmd import _positive
+from mgslam.cli.arguments import positive_int
 
 
 def register(subparsers: Any) -> None:
@@ -19,7 +19,7 @@ def register(subparsers: Any) -> None:
         "package and its AlexNet weights; without them it is reported unavailable.",
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
-    p.add_argument("--every", type=_positive, default=5, metavar="N", help="every N-th frame")
+    p.add_argument("--every", type=positive_int, default=5, metavar="N", help="every N-th frame")
     p.add_argument("--json", metavar="FILE", help="also write the figures and per-frame rows")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
     p.set_defaults(func=main)

@@ -12,17 +12,8 @@ import numpy as np
 from tqdm import tqdm
 
 from mgslam.atomic import atomic_open
+from mgslam.cli.arguments import positive_int
 from mgslam.errors import MgslamError
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1: {text!r}")
-    return value
 
 
 def register(subparsers: Any) -> None:
@@ -33,7 +24,7 @@ def register(subparsers: Any) -> None:
         "(trajectory.tum) and write PNGs named by timestamp.",
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
-    p.add_argument("--every", type=_positive, default=1, metavar="N", help="every N-th pose")
+    p.add_argument("--every", type=positive_int, default=1, metavar="N", help="every N-th pose")
     p.add_argument("--out", metavar="DIR", help="output folder (default RUN_DIR/renders)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
