@@ -115,11 +115,9 @@ class GraphBackend:
         return self._patch_slot[np.asarray(patch_ids, dtype=np.int64)]
 
     def depths(self, patch_ids: Iterable[int]) -> np.ndarray:
-        ids = np.asarray(list(patch_ids) if not isinstance(patch_ids, np.ndarray) else patch_ids)
-        ids = ids.astype(np.int64)
+        """Inverse depths of patches, gathered from their hosts' vectors."""
+        ids = np.fromiter(patch_ids, dtype=np.int64)
         out = np.empty(len(ids))
-        if len(ids) == 0:
-            return out
         hosts = self._patch_host[ids]
         for host in np.unique(hosts):
             sel = hosts == host
