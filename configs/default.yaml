@@ -18,6 +18,7 @@ frontend:
   init_frames: 8            # frames collected before initialization
   init_min_parallax: 8.0    # px median flow needed to initialize
   iterations: 2             # flow/optimization rounds per frame
+  relocalize_after: 3       # lost frames in a row before tracking starts a new segment
   coarse_patches: 288       # patches aligned frame to frame to locate each new frame (PnP)
   sampler: random           # random | render
   border: 8                 # px margin kept free of patch centres

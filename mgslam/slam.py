@@ -183,6 +183,7 @@ def run_slam(
         "lost_frames": tracker.stats.lost
         if tracker.initialized
         else sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records}),
+        "segments": tracker.stats.segments,
         "interrupted": interrupted,
         "skipped_frames": list(getattr(reader, "skipped", [])),
         "variables": backend.num_variables(),

@@ -96,6 +96,10 @@ class FakeTracker:
         self.backend = FakeBackend()
         self.batches: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []
         self.optimized = 0
+        self.segment_starts = [0]
+
+    def segment_of(self, frame: int) -> int:
+        return sum(start <= frame for start in self.segment_starts) - 1
 
     def add_loop_edges(self, host, target, patch_ids, flow_targets, confidences) -> str:
         self.batches.append((host, target, patch_ids, flow_targets, confidences))
@@ -275,6 +279,20 @@ def test_closer_adds_both_directions_for_a_revisit(views, lap, intrinsics) -> No
         assert targets.shape == (len(ids), 2) and np.count_nonzero(conf) >= 10
     stats = closer.stats()
     assert stats["verified"] == len(closer.loops) and stats["descriptor"] == FALLBACK_DESCRIPTOR
+
+
+def test_closer_leaves_out_loops_between_segments(views, lap, intrinsics) -> None:
+    """Tracking was lost before keyframe 4: the revisit of keyframe 0 joins two segments."""
+    order = [0, 30, 60, 90, 1, 2]
+    tracker = FakeTracker()
+    tracker.segment_starts = [0, 4]
+    closer = LoopCloser(
+        _loop_config(r_recent=2, cooldown=0, tau_sim_fallback=0.6), intrinsics, GradientDescriptor()
+    )
+    _feed(closer, tracker, [views[i] for i in order], lap[order])
+    closer.finish(tracker)
+    assert tracker.batches == [] and closer.loops == [] and tracker.optimized == 0
+    assert closer.stats()["rejected_segments"] >= 1
 
 
 def test_loop_batch_moves_isam2_estimate_towards_truth(scene, intrinsics) -> None:

@@ -112,11 +112,13 @@ def test_unwritable_output_folder_is_refused_before_tracking(inputs) -> None:
 
 
 @pytest.mark.slow
-# "sudden jump" (40 frames dropped at once) is not here: recovery from it is not reliable yet;
-# tools/robustness.py still runs it and reports the outcome.
-@pytest.mark.parametrize("case", ["blank frame", "dropped frame", "pure rotation"])
+@pytest.mark.parametrize(
+    "case",
+    ["blank frame", "blank run (10 frames)", "dropped frame", "pure rotation", "sudden jump"],
+)
 def test_tracking_survives(case: str, scenes, tmp_path: Path) -> None:
-    reader = scenes.sequence(scenes.plan(case)[:26])  # the tool runs all 34 frames
+    plan = scenes.plan(case)
+    reader = scenes.sequence(plan if "jump" in case or "run" in case else plan[:26])
     result, crash = rb.track(reader, tmp_path / "run")
     verdict = rb.judge_tracking(case, reader, result, crash)
     assert verdict.passed, f"{verdict.outcome}; {verdict.figure}"
@@ -125,6 +127,8 @@ def test_tracking_survives(case: str, scenes, tmp_path: Path) -> None:
         assert [20, 20] in result.summary["lost_segments"] or any(
             a <= 20 <= b for a, b in result.summary["lost_segments"]
         )
+    # a short loss resumes the segment; a jump to an unseen view starts a new one
+    assert len(result.summary["segments"]) == (2 if "jump" in case else 1)
 
 
 def test_judge_tracking_flags_nan_and_unmarked_blank_frames(base, tmp_path: Path) -> None:

@@ -3,6 +3,13 @@
 Per frame: predict the pose (damped linear motion), align the live patches coarsely from the
 previous frame, refine the pose with PnP, measure every patch-to-frame edge with the patch flow,
 and hand the weighted reprojection factors to the backend as one batch per (host, target) pair.
+
+A frame PnP cannot locate is lost: it stays out of the graph and keeps the motion model's pose.
+After ``relocalize_after`` lost frames in a row the tracker also collects frames for a new
+two-view initialization. Whichever succeeds first wins: a frame located against the old segment
+resumes it; a new initialization freezes the old segment and starts a new one, placed where the
+motion model left the camera and scaled to the old segment's scene depth, under a gauge prior of
+its own. Segments are not joined: the loop closer leaves loops between segments out.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from mgslam.geometry import invert_pose
 
 MIN_CONFIDENCE = 0.05
 MIN_EDGES = 3
+MIN_PNP_INLIERS = 30  # fewer PnP inliers than this and the frame is lost
 
 
 @dataclass
@@ -66,6 +74,7 @@ class TrackerStats:
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     lost: list[int] = field(default_factory=list)
     initialized_at: int | None = None
+    segments: list[int] = field(default_factory=list)  # the first frame of each segment
 
 
 class Tracker:
@@ -105,7 +114,13 @@ class Tracker:
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
         self.keyframe_listeners: list[KeyframeListener] = []
-        self.initialized = False
+        self.initialized = False  # once tracking has started; it stays True after a loss
+        self.relocalizing = False  # lost: initializing a new segment
+        self._segment_start = 0  # index in graph.frames of the current segment's first frame
+        self._segment_head: int | None = None  # the current segment's second frame (kept)
+        self._lost_run = 0  # consecutive lost frames
+        self._anchor: tuple[int, np.ndarray] | None = None  # (frame, relative) lost frames follow
+        self._anchor_depth = 1.0  # median scene depth of the segment that was lost
 
     # public -----------------------------------------------------------------------------------
     def process(self, frame: Frame) -> None:
@@ -113,12 +128,28 @@ class Tracker:
         grey = to_grey(frame.image)
         if not self.initialized:
             self._initialize_step(frame, grey)
-            return
-        self._track(frame, grey)
+        elif self._track(frame, grey):
+            if self.relocalizing:  # located against the old segment: it goes on
+                self._mark_lost([f.index for f, _ in self._init_buffer])
+                self._init_buffer, self._init_tracks = [], []
+                self.relocalizing = False
+        else:
+            self._lose(frame, grey)
 
     def finish(self) -> None:
         """End of the sequence: every frame still in the graph becomes a keyframe."""
+        if self.relocalizing:  # the frames waiting for a new segment keep the motion model's pose
+            self._mark_lost([f.index for f, _ in self._init_buffer])
         self._confirm_keyframes(everything=True)
+
+    def segment_of(self, frame: int) -> int:
+        """Which segment (0, 1, ...) tracked graph frame ``frame``."""
+        return int(np.searchsorted(self.stats.segments, frame, side="right")) - 1
+
+    @property
+    def segment_frames(self) -> list[int]:
+        """The keyframes of the segment being tracked."""
+        return self.graph.frames[self._segment_start :]
 
     def keyframe_poses(self, frames: list[int] | None = None) -> dict[int, np.ndarray]:
         """Current camera-to-world estimates of ``frames`` (default: every graph frame)."""
@@ -204,7 +235,10 @@ class Tracker:
     # initialization ---------------------------------------------------------------------------
     def _initialize_step(self, frame: Frame, grey: np.ndarray) -> None:
         cfg = self.cfg
-        self.records.append(FrameRecord(frame.timestamp, frame.index, path=frame.path))
+        reference, relative = self._anchor if self.relocalizing else (None, None)
+        self.records.append(
+            FrameRecord(frame.timestamp, frame.index, reference, relative, path=frame.path)
+        )
         if not self._init_buffer:
             points = self.sampler.sample(frame.image, 4 * cfg["patches_per_frame"])
             self._init_buffer = [(frame, grey)]
@@ -231,12 +265,28 @@ class Tracker:
             self._restart_initialization(frame, grey)  # no geometry yet: keep waiting
 
     def _restart_initialization(self, frame: Frame, grey: np.ndarray) -> None:
-        """Start over from ``frame``; the buffered frames before it get no pose."""
+        """Start over from ``frame``; the buffered frames before it are lost (before the first
+        segment they get no pose; later ones keep the motion model's)."""
         lost = {f.index for f, _ in self._init_buffer if f.index != frame.index}
-        self.stats.lost.extend(sorted(lost))
-        self.records = [r for r in self.records if r.frame not in lost and r.frame != frame.index]
+        self._mark_lost(lost)
+        drop = {frame.index} if self.relocalizing else lost | {frame.index}
+        self.records = [r for r in self.records if r.frame not in drop]
         self._init_buffer = []
         self._initialize_step(frame, grey)
+
+    def _mark_lost(self, frames) -> None:
+        self.stats.lost.extend(f for f in sorted(frames) if f not in self.stats.lost)
+
+    def _close_segment(self) -> None:
+        """A new segment starts: freeze the old one and hand its keyframes on."""
+        registry = self.backend.registry
+        for name in [e.name for e in self.graph.edges.values()]:
+            if name in registry and registry[name].kind == BatchKind.WINDOW:
+                self.backend.freeze(name)
+        self.backend.update()
+        self._confirm_keyframes(everything=True)
+        self._last_flow = {}
+        self.images.clear()
 
     def _two_view_init(self, good: np.ndarray) -> bool:
         """Relative pose and patch depths of the first and last buffered frames."""
@@ -250,6 +300,7 @@ class Tracker:
         if inliers < 30:
             return False
         t = t.reshape(3) / np.linalg.norm(t)
+        scale = 1.0
         t_10 = np.eye(4)  # camera 0 to camera 1
         t_10[:3, :3] = R
         t_10[:3, 3] = t
@@ -269,14 +320,27 @@ class Tracker:
         first_frame, _ = self._init_buffer[0]
         last_frame, last_grey = self._init_buffer[-1]
         i0, i1 = first_frame.index, last_frame.index
-        pose1 = invert_pose(t_10)
+        pose0, gauge = np.eye(4), "gauge"
+        if self.relocalizing:  # continue where the motion model left the camera, at the old depth
+            reference, relative = self._anchor
+            pose0 = self.backend.pose(reference) @ relative
+            scale = self._anchor_depth / float(np.median(depth0[ok]))
+            t_10[:3, 3] *= scale
+            pts *= scale
+            depth0 = depth0 * scale
+            gauge = f"gauge{i0}"
+            self._close_segment()
+        pose1 = pose0 @ invert_pose(t_10)
         # intermediate frames: PnP on the triangulated points, kept relative to frame 0
         idx = np.nonzero(good)[0][ok]
         for (frame, _), track in zip(self._init_buffer[1:-1], self._init_tracks[1:-1], strict=True):
-            rel = self._pnp(pts[ok], track[idx], None)
+            rel = self._pnp(pts[ok], track[idx], None)[0]
             record = next(r for r in self.records if r.frame == frame.index)
             record.reference = i0
             record.relative = rel if rel is not None else np.eye(4)
+        for record in self.records[-len(self._init_buffer) :]:
+            if record.frame in (i0, i1):
+                record.reference = record.relative = None
         # patches of frame 0: the best-conditioned inliers, with triangulated depths
         count = self.cfg["patches_per_frame"]
         order = np.argsort(-self._init_conf[idx], kind="stable")[:count]
@@ -288,33 +352,39 @@ class Tracker:
         self.images[i1] = last_grey
         self._rgb[i0] = first_frame.image
         self._rgb[i1] = last_frame.image
-        self.graph.frames = [i0, i1]
+        self._segment_start = len(self.graph.frames)
+        self.graph.frames.extend([i0, i1])
         ids0 = self.graph.add_patches(i0, centres0, self._colours(first_frame.image, centres0))
-        self.backend.add_pose(i0, np.eye(4))
+        self.backend.add_pose(i0, pose0)
         self.backend.add_pose(i1, pose1)
         self.backend.add_depths(i0, ids0, inv0)
         self._add_depth_priors(i0, ids0, inv0)
         prior = gtsam.PriorFactorPose3(
-            X(i0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, self.pose_prior_sigma)
+            X(i0), gtsam.Pose3(pose0), gtsam.noiseModel.Isotropic.Sigma(6, self.pose_prior_sigma)
         )
-        scale = make_distance_factor(X(i0), X(i1), 1.0, self.scale_prior_sigma)
-        self.backend.set_batch("gauge", BatchKind.PRIOR, [prior, scale])
+        distance = make_distance_factor(X(i0), X(i1), scale, self.scale_prior_sigma * scale)
+        self.backend.set_batch(gauge, BatchKind.PRIOR, [prior, distance])
         guesses = self._init_tracks[-1][sel]
         self._measure_edges(i0, i1, ids0, guesses)
         self._add_frame_patches(last_frame, i1)
         self.backend.update(extra_iterations=2)
-        self.initialized = True
-        self.stats.initialized_at = i1
+        if not self.initialized:
+            self.stats.initialized_at = i1
+        self.initialized, self.relocalizing = True, False
+        self.stats.segments.append(i0)
+        self._segment_head = i1
+        self._lost_run = 0
         self._init_buffer = []
         self._init_tracks = []
         return True
 
     def _pnp(
         self, points: np.ndarray, pixels: np.ndarray, guess: np.ndarray | None
-    ) -> np.ndarray | None:
-        """Camera-to-world pose of a frame observing world ``points`` at ``pixels``."""
+    ) -> tuple[np.ndarray | None, int]:
+        """Camera-to-world pose of a frame observing world ``points`` at ``pixels``, and the
+        number of RANSAC inliers."""
         if len(points) < 6:
-            return None
+            return None, 0
         K = self.intrinsics.K
         if guess is not None:
             t_cw = invert_pose(guess)
@@ -337,24 +407,26 @@ class Tracker:
                 points, pixels, K, None, iterationsCount=100, reprojectionError=3.0
             )
         if not ok or inl is None or len(inl) < 6:
-            return None
+            return None, 0
         t_cw = np.eye(4)
         t_cw[:3, :3] = cv2.Rodrigues(rvec)[0]
         t_cw[:3, 3] = tvec.reshape(3)
-        return invert_pose(t_cw)
+        return invert_pose(t_cw), len(inl)
 
     # tracking ---------------------------------------------------------------------------------
-    def _track(self, frame: Frame, grey: np.ndarray) -> None:
+    def _track(self, frame: Frame, grey: np.ndarray) -> bool:
+        """Locate ``frame`` and add it to the graph; False (and nothing added) if it is lost."""
         cfg = self.cfg
         timings = self.stats.timings
         n = frame.index
-        frames = self.graph.frames
+        frames = self.segment_frames
         t0 = time.perf_counter()
         prev = frames[-1]
         pose_prev = self.backend.pose(prev)
-        if len(frames) >= 2:
+        if len(frames) >= 2:  # lost frames since ``prev`` extend the step
             delta = gtsam.Pose3(invert_pose(self.backend.pose(frames[-2])) @ pose_prev)
-            step = gtsam.Pose3.Expmap(cfg["motion_damping"] * gtsam.Pose3.Logmap(delta))
+            damping = cfg["motion_damping"] * (1 + self._lost_run)
+            step = gtsam.Pose3.Expmap(damping * gtsam.Pose3.Logmap(delta))
             predicted = pose_prev @ step.matrix()
         else:
             predicted = pose_prev
@@ -374,11 +446,12 @@ class Tracker:
         # patches of the previous frame have no measured depth yet: they cannot locate the camera
         good = (coarse.confidence > 0.3) & front & (self.graph.host[live] != prev)
         points = self._world_points(live[good], depth[good])
-        pose = self._pnp(points, coarse.targets[good], predicted)
-        if pose is None or not np.all(np.isfinite(pose)):
-            self.stats.lost.append(n)
-            pose = predicted
+        pose, inliers = self._pnp(points, coarse.targets[good], predicted)
         timings["pose"] += time.perf_counter() - t1
+        if pose is None or inliers < MIN_PNP_INLIERS or not np.all(np.isfinite(pose)):
+            self._anchor = (prev, invert_pose(pose_prev) @ predicted)
+            return False
+        self._lost_run = 0
         self.images[n] = grey
         self._rgb[n] = frame.image
         self.records.append(FrameRecord(frame.timestamp, n, path=frame.path))
@@ -413,6 +486,28 @@ class Tracker:
         self._manage_keyframes()
         self._freeze_old_batches()
         self._confirm_keyframes()
+        return True
+
+    def _lose(self, frame: Frame, grey: np.ndarray) -> None:
+        """Frame ``frame`` could not be located: it follows the motion model, out of the graph;
+        too many in a row also feed a new initialization."""
+        self._lost_run += 1
+        if self._lost_run >= self.cfg["relocalize_after"]:
+            if not self.relocalizing:
+                self._anchor_depth = 1.0 / self._median_inverse_depth(self.segment_frames[-4:])
+                self.relocalizing = True
+            self._initialize_step(frame, grey)
+            return
+        self._mark_lost([frame.index])
+        self.records.append(
+            FrameRecord(frame.timestamp, frame.index, *self._anchor, path=frame.path)
+        )
+
+    def _median_inverse_depth(self, frames: list[int]) -> float:
+        """Median inverse depth of the patches of ``frames`` (1 where there is none)."""
+        ids = np.concatenate([self.graph.patches_of(h) for h in frames] or [[]]).astype(np.int64)
+        inv = float(np.median(self.backend.depths(ids))) if len(ids) else 1.0
+        return inv if np.isfinite(inv) and inv > 0 else 1.0
 
     def _coarse_subset(self, hosts: list[int], prev: int) -> np.ndarray:
         """Patches aligned from the previous frame to locate the new one: all of the previous
@@ -435,13 +530,7 @@ class Tracker:
             frame.image, self.cfg["patches_per_frame"], pose=self.backend.pose(n)
         )
         ids = self.graph.add_patches(n, centres, self._colours(frame.image, centres))
-        recent = np.concatenate(
-            [self.graph.patches_of(h) for h in self.graph.frames[-4:-1]] or [[]]
-        )
-        recent = recent.astype(np.int64)
-        inv = np.median(self.backend.depths(recent)) if len(recent) else 1.0
-        inv = float(inv) if np.isfinite(inv) and inv > 0 else 1.0
-        values = np.full(len(ids), inv)
+        values = np.full(len(ids), self._median_inverse_depth(self.segment_frames[-4:-1]))
         self.backend.add_depths(n, ids, values)
         self._add_depth_priors(n, ids, values)
         self.stats.timings["factors"] += time.perf_counter() - t
@@ -504,11 +593,11 @@ class Tracker:
 
     def _manage_keyframes(self) -> None:
         """DPVO's rule: drop the frame whose neighbours moved less than the threshold."""
-        frames = self.graph.frames
+        frames = self.segment_frames
         if len(frames) < 6:
             return
         i, k, j = frames[-5], frames[-4], frames[-3]
-        if k == self.stats.initialized_at:
+        if k == self._segment_head:
             return
         motion = 0.5 * (self._motion(i, j) + self._motion(j, i))
         if motion >= self.cfg["keyframe_threshold"]:
@@ -522,9 +611,12 @@ class Tracker:
             X(k), gtsam.Pose3(self.backend.pose(k)), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
         )
         self.backend.set_batch(f"anchor{k}", BatchKind.PRIOR, [anchor])
-        record = next(r for r in self.records if r.frame == k)
-        record.reference = i
-        record.relative = relative
+        for record in reversed(self.records):  # k and the lost frames that followed it
+            if record.frame == k:
+                record.reference, record.relative = i, relative
+                break
+            if record.reference == k:
+                record.reference, record.relative = i, relative @ record.relative
 
     def _motion(self, a: int, b: int) -> float:
         """Mean pixel motion of frame ``a``'s patches reprojected into frame ``b``."""

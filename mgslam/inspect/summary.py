@@ -27,7 +27,7 @@ def _quantiles(x: np.ndarray) -> dict[str, float]:
 
 def _prior_kind(name: str) -> str:
     """Which tracker prior a batch name stands for."""
-    if name == "gauge":
+    if name.startswith("gauge"):
         return "gauge"
     if name.startswith("anchor"):
         return "anchor"

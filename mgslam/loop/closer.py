@@ -183,6 +183,9 @@ class LoopCloser:
     def _apply(self, tracker: Tracker, p: LoopProposal) -> None:
         """Add both directions' loop batches and optimize globally; record the correction."""
         new, old = p.new, p.old
+        if tracker.segment_of(new.frame) != tracker.segment_of(old.frame):
+            self.counts["rejected_segments"] += 1  # segments are not joined (see Tracker)
+            return
         before = tracker.backend.pose(new.frame)
         batches = []
         for host, target, ids, targets, conf in (
