@@ -17,7 +17,7 @@ frontend:
   motion_damping: 0.5       # damped linear motion model
   init_frames: 8            # frames collected before initialization
   init_min_parallax: 8.0    # px median flow needed to initialize
-  iterations: 2             # flow/optimization rounds per frame
+  iterations: 1             # flow/optimization rounds per frame (2: +60 % time, no better)
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
   coarse_patches: 288       # patches aligned frame to frame to locate each new frame (PnP)
   sampler: random           # random | render
@@ -55,7 +55,7 @@ loop:
   max_candidates: 3         # best candidates verified per keyframe
   cooldown: 3               # keyframes after a verified loop that are not searched
   batch_size: 8             # keyframes embedded together
-  iterations: 10            # extra iSAM2 iterations of the global optimization per loop
+  iterations: 1             # relinearize-and-solve rounds of the global optimization per loop
 
 mapping:
   enabled: true

@@ -8,8 +8,8 @@ from factors.reprojection import (
     calib_tuple,
     huber_weights,
     make_pair_factor,
+    pair_quadratics,
     reprojection_residuals,
-    skew,
 )
 
 __all__ = [
@@ -22,6 +22,6 @@ __all__ = [
     "calib_tuple",
     "huber_weights",
     "make_pair_factor",
+    "pair_quadratics",
     "reprojection_residuals",
-    "skew",
 ]

@@ -13,6 +13,7 @@ right perturbation ``T * Expmap(xi)`` with ``xi = (omega, v)``. Inverse depths a
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Protocol
 
 import gtsam
@@ -65,40 +66,37 @@ def _pose_rt(pose: PoseLike) -> tuple[np.ndarray, np.ndarray]:
     return m[:3, :3], m[:3, 3]
 
 
-_SKEW_FLAT = np.array([1, 2, 3, 5, 6, 7])  # off-diagonal entries of a row-major 3x3
-_SKEW_SRC = np.array([2, 1, 2, 0, 1, 0])
-_SKEW_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices (n, 3, 3) of vectors (n, 3): ``skew(a) @ b == cross(a, b)``."""
-    out = np.zeros((v.shape[0], 9))
-    out[:, _SKEW_FLAT] = v[:, _SKEW_SRC] * _SKEW_SIGN
-    return out.reshape(-1, 3, 3)
+def relative_motion(m_host: np.ndarray, m_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_ji, t_ji)`` taking host-camera points into the target camera (4x4 camera-to-world
+    poses, or stacks (b, 4, 4) of them)."""
+    r_jt = np.swapaxes(m_target[..., :3, :3], -1, -2)
+    t_ji = (r_jt @ (m_host[..., :3, 3] - m_target[..., :3, 3])[..., None])[..., 0]
+    return r_jt @ m_host[..., :3, :3], t_ji
 
 
 def _project(
-    m_host: np.ndarray,
-    m_target: np.ndarray,
+    r_ji: np.ndarray,
+    t_ji: np.ndarray,
     inv_depths: np.ndarray,
     fxy: tuple[float, float, float, float],
     rays: np.ndarray,
-    neg_skew_rays: np.ndarray | None,
+    jacobians: bool,
     targets: np.ndarray,
     min_depth: float,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
-    """Core vectorized pass on 4x4 pose matrices and precomputed rays.
+    """Core vectorized pass on the relative motion (one (3, 3), (3,) pair, or one per edge:
+    (n, 3, 3), (n, 3)) and precomputed rays; elementwise, as numpy is slow on stacks of tiny
+    matrix products.
 
     Returns ``(residual (n, 2), J_pose (n, 2, 12) = [J_host | J_target], J_depth (n, 2),
-    valid)``; the Jacobians are computed only when ``neg_skew_rays`` (``-skew(rays)``) is given.
+    valid)``; the Jacobians are computed only when ``jacobians`` is set.
     """
     fx, fy, cx, cy = fxy
-    r_i, t_i = m_host[:3, :3], m_host[:3, 3]
-    r_j, t_j = m_target[:3, :3], m_target[:3, 3]
-    r_ji = r_j.T @ r_i
-    t_ji = r_j.T @ (t_i - t_j)
     d = inv_depths
-    q = rays @ r_ji.T + d[:, None] * t_ji
+    r_ji, t_ji = r_ji.reshape(-1, 3, 3), t_ji.reshape(-1, 3)
+    # rays are (x, y, 1)
+    q = r_ji[:, :, 0] * rays[:, :1] + r_ji[:, :, 1] * rays[:, 1:2] + r_ji[:, :, 2]
+    q += d[:, None] * t_ji
     valid = (q[:, 2] > min_depth) & np.isfinite(q).all(axis=1)
     all_valid = bool(valid.all())
     if not all_valid:  # keep NaN/inf of invalid edges out of the arithmetic below
@@ -109,23 +107,23 @@ def _project(
     res = xy * (fx, fy) + (cx, cy) - targets
     if not all_valid:
         res[~valid] = 0.0
-    if neg_skew_rays is None:
+    if not jacobians:
         return res, None, None, valid
-    # d proj / d q; its rows are f iz (1, 0, -x) and f iz (0, 1, -y); zero on invalid edges.
+    # d proj / d q; its rows are dp_k = f_k iz (e_k - xy_k e_z); zero on invalid edges.
     fiz = iz[:, None] * (fx, fy)
     dp = np.zeros((q.shape[0], 2, 3))
     dp[:, 0, 0] = fiz[:, 0]
     dp[:, 1, 1] = fiz[:, 1]
     dp[:, :, 2] = -fiz * xy
-    a = dp @ r_ji
+    a = fiz[:, :, None] * (r_ji[:, :2, :] - xy[:, :, None] * r_ji[:, 2:3, :])  # dp @ R_ji
     j_pose = np.empty((q.shape[0], 2, 12))
-    # Host, T_wi Exp(omega, v): dq = R_ji (omega x b + d v).
-    j_pose[:, :, 0:3] = a @ neg_skew_rays
+    # Host, T_wi Exp(omega, v): dq = R_ji (omega x b + d v); a_k (omega x b) = (b x a_k) omega.
+    j_pose[:, :, 0:3] = np.cross(rays[:, None, :], a)
     j_pose[:, :, 3:6] = a * d[:, None, None]
-    # Target, T_wj Exp(omega, v): dq = q x omega - d v.
-    j_pose[:, :, 6:9] = dp @ skew(q)
+    # Target, T_wj Exp(omega, v): dq = q x omega - d v; dp_k (q x omega) = (dp_k x q) omega.
+    j_pose[:, :, 6:9] = np.cross(dp, q[:, None, :])
     j_pose[:, :, 9:12] = dp * -d[:, None, None]
-    j_depth = dp @ t_ji
+    j_depth = fiz * (t_ji[:, :2] - xy * t_ji[:, 2:])  # dp @ t_ji
     if not all_valid:
         j_pose[~valid] = 0.0
         j_depth[~valid] = 0.0
@@ -162,7 +160,7 @@ def reprojection_residuals(
             f"{tg.shape[0]} targets"
         )
     res, jp, jd, valid = _project(
-        m_host, m_target, d, calib_tuple(calib), rays, -skew(rays), tg, min_depth
+        *relative_motion(m_host, m_target), d, calib_tuple(calib), rays, True, tg, min_depth
     )
     assert jp is not None and jd is not None
     return res, jp[:, :, :6].copy(), jp[:, :, 6:].copy(), jd, valid
@@ -215,7 +213,6 @@ class PairEdges:
         self.sqrt_w = np.sqrt(w)
         self.huber = float(huber)
         self.min_depth = float(min_depth)
-        self.neg_skew = -skew(self.rays)
 
     def __len__(self) -> int:
         return len(self.slots)
@@ -227,24 +224,15 @@ class PairEdges:
         if self.slots.max() >= len(depths):
             raise ValueError(f"slot {self.slots.max()} outside a {len(depths)}-vector of depths")
         res, jp, jd, _ = _project(
-            m_host,
-            m_target,
+            *relative_motion(m_host, m_target),
             np.asarray(depths, dtype=np.float64)[self.slots],
             self.fxy,
             self.rays,
-            self.neg_skew if jacobians else None,
+            jacobians,
             self.targets,
             self.min_depth,
         )
-        scale = self.sqrt_w
-        if self.huber > 0:
-            norms = scale * np.hypot(res[:, 0], res[:, 1])
-            scale = scale * np.sqrt(huber_weights(norms, self.huber))
-        res *= scale[:, None]
-        if jp is not None and jd is not None:
-            jp *= scale[:, None, None]
-            jd *= scale[:, None]
-        return res, jp, jd
+        return _whiten(res, jp, jd, self.sqrt_w, self.huber)
 
     def hessian(
         self,
@@ -258,33 +246,118 @@ class PairEdges:
         Equals the linearization of ``make_pair_factor``; built directly from the per-edge
         Jacobians, so the dense 2n x (12 + m) Jacobian never exists.
         """
-        res, jp, jd = self.whitened(m_host, m_target, depths, jacobians=True)
-        assert jp is not None and jd is not None
-        m = len(depths)
-        a = jp.reshape(-1, 12)  # rows of all edges
-        pose = a.T @ a
-        cross = np.zeros((12, m))
-        cross[:, self.slots] = (jp * jd[:, :, None]).sum(axis=1).T
-        g_pose = -(a.T @ res.reshape(-1))
-        g_depth = np.zeros(m)
-        g_depth[self.slots] = -(jd * res).sum(axis=1)
-        diag = np.zeros(m)
-        diag[self.slots] = (jd * jd).sum(axis=1)
+        return pair_quadratics([self], [(m_host, m_target, depths)])[0].factor(keys)
+
+
+def _whiten(
+    res: np.ndarray,
+    jp: np.ndarray | None,
+    jd: np.ndarray | None,
+    sqrt_w: np.ndarray,
+    huber: float,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Scale residuals and Jacobians by the confidence and the Huber IRLS weight (in place)."""
+    scale = sqrt_w
+    if huber > 0:
+        norms = scale * np.hypot(res[:, 0], res[:, 1])
+        scale = scale * np.sqrt(huber_weights(norms, huber))
+    res *= scale[:, None]
+    if jp is not None and jd is not None:
+        jp *= scale[:, None, None]
+        jd *= scale[:, None]
+    return res, jp, jd
+
+
+@dataclass
+class PairQuadratic:
+    """The Gauss-Newton quadratic of one edge batch: Hessian blocks, gradient and error."""
+
+    pose: np.ndarray  # (12, 12): host and target poses
+    cross: np.ndarray  # (12, m): poses x depths
+    depth_diag: np.ndarray  # (m,): the depth block is diagonal
+    g_pose: np.ndarray  # (12,)
+    g_depth: np.ndarray  # (m,)
+    error: float  # sum of squared whitened residuals
+
+    def factor(self, keys: tuple[int, int, int]) -> gtsam.HessianFactor:
+        """As a HessianFactor on (host pose, target pose, host depths)."""
+        p, c, g = self.pose, self.cross, self.g_pose
         return gtsam.HessianFactor(
-            keys[0],
-            keys[1],
-            keys[2],
-            pose[:6, :6],
-            pose[:6, 6:],
-            cross[:6],
-            g_pose[:6],
-            pose[6:, 6:],
-            cross[6:],
-            g_pose[6:],
-            np.diag(diag),
-            g_depth,
-            float(np.sum(res * res)),
-        )
+            keys[0], keys[1], keys[2],
+            p[:6, :6], p[:6, 6:], c[:6], g[:6],
+            p[6:, 6:], c[6:], g[6:],
+            np.diag(self.depth_diag), self.g_depth, self.error,
+        )  # fmt: skip
+
+
+def pair_quadratics(
+    edges: Sequence[PairEdges],
+    points: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    chunk_edges: int = 16384,
+) -> list[PairQuadratic]:
+    """The quadratics of many edge batches, each at its (host pose, target pose, host depths),
+    in a few vectorized passes (``chunk_edges`` edges at a time)."""
+    if len(edges) != len(points):
+        raise ValueError(f"{len(edges)} edge batches for {len(points)} linearization points")
+    out: list[PairQuadratic] = []
+    start = 0
+    while start < len(edges):
+        stop, total = start, 0
+        while stop < len(edges) and (stop == start or total + len(edges[stop]) <= chunk_edges):
+            total += len(edges[stop])
+            stop += 1
+        out.extend(_quadratics_chunk(edges[start:stop], points[start:stop]))
+        start = stop
+    return out
+
+
+def _quadratics_chunk(
+    edges: Sequence[PairEdges], points: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
+) -> list[PairQuadratic]:
+    first = edges[0]
+    settings = (first.fxy, first.huber, first.min_depth)
+    if any((e.fxy, e.huber, e.min_depth) != settings for e in edges):
+        raise ValueError("batched edges must share calibration, Huber threshold and min depth")
+    counts = np.array([len(e) for e in edges])
+    depths = [np.asarray(p[2], dtype=np.float64) for p in points]
+    for e, vector in zip(edges, depths, strict=True):
+        if e.slots.max() >= len(vector):
+            raise ValueError(f"slot {e.slots.max()} outside a {len(vector)}-vector of depths")
+    r_ji, t_ji = relative_motion(
+        np.stack([p[0] for p in points]), np.stack([p[1] for p in points])
+    )
+    res, jp, jd, _ = _project(
+        np.repeat(r_ji, counts, axis=0),
+        np.repeat(t_ji, counts, axis=0),
+        np.concatenate([v[e.slots] for e, v in zip(edges, depths, strict=True)]),
+        first.fxy,
+        np.concatenate([e.rays for e in edges]),
+        True,
+        np.concatenate([e.targets for e in edges]),
+        first.min_depth,
+    )
+    assert jp is not None and jd is not None
+    res, jp, jd = _whiten(res, jp, jd, np.concatenate([e.sqrt_w for e in edges]), first.huber)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    g_pose = -np.add.reduceat(jp[:, 0] * res[:, :1] + jp[:, 1] * res[:, 1:], starts, axis=0)
+    cross_edges = jp[:, 0] * jd[:, :1] + jp[:, 1] * jd[:, 1:]
+    g_depth_edges = -(jd[:, 0] * res[:, 0] + jd[:, 1] * res[:, 1])
+    diag_edges = jd[:, 0] ** 2 + jd[:, 1] ** 2
+    errors = np.add.reduceat(res[:, 0] ** 2 + res[:, 1] ** 2, starts)
+    rows = jp.reshape(-1, 12)
+    out = []
+    for b, (e, vector) in enumerate(zip(edges, depths, strict=True)):
+        part = slice(starts[b], starts[b] + counts[b])
+        a = rows[2 * part.start : 2 * part.stop]
+        m = len(vector)
+        cross = np.zeros((12, m))
+        cross[:, e.slots] = cross_edges[part].T
+        g_depth = np.zeros(m)
+        g_depth[e.slots] = g_depth_edges[part]
+        diag = np.zeros(m)
+        diag[e.slots] = diag_edges[part]
+        out.append(PairQuadratic(a.T @ a, cross, diag, g_pose[b], g_depth, float(errors[b])))
+    return out
 
 
 def make_pair_factor(

@@ -21,6 +21,7 @@ from mgslam.backend.solvers import make_backend
 from mgslam.config import Config
 from mgslam.data.base import SequenceReader
 from mgslam.data.frame import Frame
+from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory, write_tum
 from mgslam.frontend.flow import make_flow
@@ -105,7 +106,7 @@ def run_slam(
     expected = len(range(0, total, max(data["stride"], 1)))
     if data["max_frames"]:
         expected = min(expected, data["max_frames"])
-    frames = select_frames(reader, data["stride"], data["max_frames"])
+    frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
     started = time.perf_counter()
     read_time = 0.0
     processed = 0
@@ -137,6 +138,7 @@ def run_slam(
         interrupted = True
         failure = exc
     finally:
+        frames.close()
         stop.restore()
         bar.close()
     if tracker.initialized:

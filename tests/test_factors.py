@@ -11,8 +11,8 @@ from factors import (
     bearings,
     huber_weights,
     make_pair_factor,
+    pair_quadratics,
     reprojection_residuals,
-    skew,
 )
 from mgslam.camera import Intrinsics
 
@@ -216,9 +216,6 @@ def test_bad_shapes_raise() -> None:
 
 
 def test_helpers() -> None:
-    rng = np.random.default_rng(7)
-    a, b = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
-    np.testing.assert_allclose(np.einsum("nij,nj->ni", skew(a), b), np.cross(a, b))
     rays = bearings(CALIB, np.array([[320.0, 240.0], [640.0, 540.0]]))
     np.testing.assert_allclose(rays, [[0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
     np.testing.assert_allclose(huber_weights(np.array([0.5, 2.0, 8.0]), 2.0), [1.0, 1.0, 0.25])
@@ -376,6 +373,29 @@ def test_hessian_equals_the_nonlinear_factors_linearization(huber: float) -> Non
     np.testing.assert_allclose(got.information(), expected.information(), atol=1e-9 * scale)
     np.testing.assert_allclose(got.linearTerm(), expected.linearTerm(), atol=1e-9 * scale)
     assert got.constantTerm() == pytest.approx(expected.constantTerm(), rel=1e-12)
+
+
+def test_batched_quadratics_equal_one_at_a_time() -> None:
+    """pair_quadratics over batches of different sizes and poses (split into several chunks)
+    gives each batch's own quadratic."""
+    rng = np.random.default_rng(16)
+    edges, points = [], []
+    for n in (5, 12, 1, 30):
+        t_host, t_target, pixels, depths, targets = edge_set(rng, n)
+        vector = rng.uniform(0.2, 1.0, size=n + 3)
+        slots = rng.permutation(n + 3)[:n]
+        vector[slots] = depths
+        edges.append(PairEdges(CALIB, slots, pixels, targets, rng.uniform(0.1, 2.0, n), 1.5))
+        points.append((t_host.matrix(), t_target.matrix(), vector))
+    keys = (X(0), X(1), D(0))
+    batched = pair_quadratics(edges, points, chunk_edges=20)
+    for e, point, quadratic in zip(edges, points, batched, strict=True):
+        single = e.hessian(keys, *point)
+        got = quadratic.factor(keys)
+        np.testing.assert_allclose(got.augmentedInformation(), single.augmentedInformation())
+    with pytest.raises(ValueError, match="share"):
+        other = PairEdges((1.0, 1.0, 0.0, 0.0), [0], [[1.0, 1.0]], [[1.0, 1.0]], [1.0], 1.5)
+        pair_quadratics([edges[0], other], [points[0], points[0]])
 
 
 def test_factor_keeps_its_own_copy_of_the_measurements() -> None:

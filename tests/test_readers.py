@@ -661,3 +661,24 @@ def test_presets() -> None:
     ]
     with pytest.raises(MgslamError, match="unknown dataset kind"):
         preset_for("kitti")
+
+
+def test_prefetcher_keeps_order_and_raises_where_the_reader_failed() -> None:
+    from mgslam.data.prefetch import Prefetcher
+
+    def source():
+        yield from range(5)
+        raise ValueError("frame 5 is corrupt")
+
+    items = Prefetcher(source(), depth=2)
+    assert [next(items) for _ in range(5)] == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="frame 5"):
+        next(items)
+    with pytest.raises(StopIteration):
+        next(items)
+    assert list(Prefetcher(iter(range(100)), depth=3)) == list(range(100))
+    stopped = Prefetcher(iter(range(10**9)), depth=2)
+    assert next(stopped) == 0
+    stopped.close()
+    stopped._thread.join(timeout=5)
+    assert not stopped._thread.is_alive()

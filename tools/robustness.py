@@ -787,7 +787,9 @@ def _leftovers(folder: Path) -> list[str]:
 
 
 def check_interrupt(work: Path, base: FrameList, at: int = 20) -> Result:
-    """Ctrl-C mid-run: the run stops after that frame and writes a complete, consistent folder."""
+    """Ctrl-C mid-run: the run stops and writes a complete, consistent folder. The signal comes
+    when frame ``at`` is read, which is up to a few frames ahead of tracking (frames are read
+    ahead on a thread), so the run stops at frame ``at`` or a little before."""
     from mgslam.eval.trajectory import read_tum
 
     out = work / "interrupt"
@@ -801,8 +803,8 @@ def check_interrupt(work: Path, base: FrameList, at: int = 20) -> Result:
     traj = read_tum(out / "trajectory.tum")
     ok = (
         summary["interrupted"]
-        and summary["frames"] == at + 1
-        and len(traj) == at + 1
+        and 0 < summary["frames"] <= at + 1
+        and len(traj) == summary["frames"]
         and (out / "graph.npz").is_file()
         and not _leftovers(out)
         and bool(np.all(np.isfinite(traj.poses)))

@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from factors.batches import BatchKind, BatchRegistry
-from factors.reprojection import PairEdges, make_pair_factor
+from factors.reprojection import PairEdges, make_pair_factor, pair_quadratics
 from mgslam.errors import MgslamError
 
 
@@ -68,10 +68,12 @@ class GraphBackend:
         self.edge_batches: dict[str, EdgeBatch] = {}
         self._patch_host = np.zeros(0, dtype=np.int64)
         self._patch_slot = np.zeros(0, dtype=np.int64)
+        self._pose_frames: list[int] = []
 
     # variables --------------------------------------------------------------------------------
     def add_pose(self, i: int, pose: np.ndarray) -> None:
         self._insert(X(i), gtsam.Pose3(np.asarray(pose, dtype=np.float64)))
+        self._pose_frames.append(int(i))
 
     def add_depths(self, host: int, patch_ids: np.ndarray, inv_depths: np.ndarray) -> None:
         """The inverse-depth vector of frame ``host``'s patches ``patch_ids`` (in slot order)."""
@@ -194,14 +196,24 @@ class ISAM2Backend(GraphBackend):
         self._batches_relinearized = 0  # scheduled since the last update
 
     def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
-        keys = (X(batch.host), X(batch.target), D(batch.host))
-        point = (self.pose(batch.host), self.pose(batch.target), self.host_depths(batch.host))
-        batch.linear_point = point
-        values = gtsam.Values()
-        values.insert(keys[0], gtsam.Pose3(point[0]))
-        values.insert(keys[1], gtsam.Pose3(point[1]))
-        values.insert(keys[2], point[2])
-        return gtsam.LinearContainerFactor(batch.edges.hessian(keys, *point), values)
+        return self._edge_factors([batch])[0]
+
+    def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
+        """The batches' quadratics at the current estimate, built together, in containers."""
+        points = [
+            (self.pose(b.host), self.pose(b.target), self.host_depths(b.host)) for b in batches
+        ]
+        quadratics = pair_quadratics([b.edges for b in batches], points)
+        factors = []
+        for batch, point, quadratic in zip(batches, points, quadratics, strict=True):
+            keys = (X(batch.host), X(batch.target), D(batch.host))
+            batch.linear_point = point
+            values = gtsam.Values()
+            values.insert(keys[0], gtsam.Pose3(point[0]))
+            values.insert(keys[1], gtsam.Pose3(point[1]))
+            values.insert(keys[2], point[2])
+            factors.append(gtsam.LinearContainerFactor(quadratic.factor(keys), values))
+        return factors
 
     def _moved(self, batch: EdgeBatch, cache: dict[int, np.ndarray] | None = None) -> bool:
         """Whether the batch's poses or depths moved past the thresholds since linearization.
@@ -232,16 +244,18 @@ class ISAM2Backend(GraphBackend):
         """Schedule the relinearization of moved edge batches of ``kinds`` (default: all)."""
         wanted = None if kinds is None else {BatchKind(k) for k in kinds}
         cache: dict[int, np.ndarray] = {}
-        count = 0
-        for name, batch in self.edge_batches.items():
-            if wanted is not None and self.registry[name].kind not in wanted:
-                continue
-            if self.registry.is_pending(name) or not self._moved(batch, cache):
-                continue
-            self.registry.relinearize(name, [self._edge_factor(batch)])
-            count += 1
-        self._batches_relinearized += count
-        return count
+        moved = [
+            name
+            for name, batch in self.edge_batches.items()
+            if (wanted is None or self.registry[name].kind in wanted)
+            and not self.registry.is_pending(name)
+            and self._moved(batch, cache)
+        ]
+        factors = self._edge_factors([self.edge_batches[name] for name in moved])
+        for name, factor in zip(moved, factors, strict=True):
+            self.registry.relinearize(name, [factor])
+        self._batches_relinearized += len(moved)
+        return len(moved)
 
     def freeze(self, name: str) -> None:
         """Freeze a batch at a fresh linearization (frozen batches are rarely revisited)."""
@@ -254,13 +268,25 @@ class ISAM2Backend(GraphBackend):
         """One ISAM2 update with the pending changes; also the factors added and removed."""
         new_factors, remove = self.registry.pending()
         try:
-            result = self.isam.update(new_factors, self._new_values, remove)
+            result = self.isam.update(new_factors, self._new_values, remove, self._ordering())
         except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
             raise MgslamError(f"iSAM2 update failed: {exc}") from None
         self.registry.commit(list(result.getNewFactorsIndices()))
         self._new_values = gtsam.Values()
         self.estimate = self.isam.calculateEstimate()
         return result, new_factors.size(), len(remove)
+
+    def _ordering(self) -> gtsam.KeyGroupMap:
+        """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
+        a dense factor on its host and targets, the Schur complement), then poses, the newest
+        last. Left to itself, COLAMD counts a 96-vector as one variable and may put depth
+        vectors into large separators."""
+        groups = gtsam.KeyGroupMap()
+        for i in self._pose_frames:
+            groups.insert2(X(i), 1)
+        if self._pose_frames:
+            groups.insert2(X(self._pose_frames[-1]), 2)
+        return groups
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:
         """Solve with the pending changes, then up to ``extra_iterations`` rounds of

@@ -8,6 +8,7 @@ the forward-backward disagreement and the photometric error.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -43,7 +44,8 @@ class LKFlow:
 
     ``images`` maps frame ids to grey uint8 images. ``levels`` pyramid levels with a ``window``
     pixel window; ``fb_threshold`` px of forward-backward error and ``photo_threshold`` grey levels
-    of mean patch difference each halve the confidence.
+    of mean patch difference each halve the confidence. The (host, target) pairs of one
+    ``predict`` call run on as many threads as OpenCV is allowed (OpenCV releases the GIL).
     """
 
     def __init__(
@@ -58,6 +60,7 @@ class LKFlow:
         self.fb_threshold = fb_threshold
         self.photo_threshold = photo_threshold
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+        self._pool: ThreadPoolExecutor | None = None
 
     def _lk(
         self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray, levels: int
@@ -120,11 +123,22 @@ class LKFlow:
         out = np.zeros((len(hosts), 2))
         conf = np.zeros(len(hosts))
         pairs = np.stack([hosts, targets], axis=1) if len(hosts) else np.zeros((0, 2), int)
-        for host, target in np.unique(pairs, axis=0):
-            sel = np.nonzero((hosts == host) & (targets == target))[0]
-            result = self.track(
-                images[int(host)], images[int(target)], centres[sel], reprojections[sel]
-            )
+        selections = [
+            np.nonzero((hosts == host) & (targets == target))[0]
+            for host, target in np.unique(pairs, axis=0)
+        ]
+
+        def track(sel: np.ndarray) -> FlowResult:
+            host, target = int(hosts[sel[0]]), int(targets[sel[0]])
+            return self.track(images[host], images[target], centres[sel], reprojections[sel])
+
+        if cv2.getNumThreads() > 1 and len(selections) > 1:
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(cv2.getNumThreads(), thread_name_prefix="lk")
+            results = list(self._pool.map(track, selections))
+        else:
+            results = [track(sel) for sel in selections]
+        for sel, result in zip(selections, results, strict=True):
             out[sel] = result.targets
             conf[sel] = result.confidence
         return FlowResult(out, conf)

@@ -365,7 +365,7 @@ class Tracker:
         distance = make_distance_factor(X(i0), X(i1), scale, self.scale_prior_sigma * scale)
         self.backend.set_batch(gauge, BatchKind.PRIOR, [prior, distance])
         guesses = self._init_tracks[-1][sel]
-        self._measure_edges(i0, i1, ids0, guesses)
+        self._measure_edges(i1, [(i0, ids0, guesses)])
         self._add_frame_patches(last_frame, i1)
         self.backend.update(extra_iterations=2)
         if not self.initialized:
@@ -462,6 +462,7 @@ class Tracker:
         }
         t2 = time.perf_counter()
         self._last_flow = {}
+        requests = []
         for h in hosts:
             ids = self.graph.patches_of(h)
             if len(ids) == 0:
@@ -470,7 +471,8 @@ class Tracker:
             g = np.array([start_guess.get(int(k), reproj[r]) for r, k in enumerate(ids)])
             inside = valid & self._inside(g)
             if inside.sum() >= MIN_EDGES:
-                self._measure_edges(h, n, ids[inside], g[inside])
+                requests.append((h, ids[inside], g[inside]))
+        self._measure_edges(n, requests)
         timings["flow"] += time.perf_counter() - t2
         self._add_frame_patches(frame, n)
         t3 = time.perf_counter()
@@ -540,18 +542,42 @@ class Tracker:
         prior = gtsam.PriorFactorVector(D(frame), np.asarray(values, dtype=np.float64), noise)
         self.backend.set_batch(f"p{frame}", BatchKind.PRIOR, [prior], {"frame": frame})
 
-    def _measure_edges(self, host: int, target: int, ids: np.ndarray, guesses: np.ndarray) -> None:
-        """Run the patch flow on the edges ``ids`` -> ``target`` and (re)place their batch."""
+    def _measure_edges(
+        self, target: int, requests: list[tuple[int, np.ndarray, np.ndarray]]
+    ) -> None:
+        """Run the patch flow once on the edges of every (host, patch ids, guesses) request into
+        ``target`` and (re)place their batches."""
+        if not requests:
+            return
+        ids = np.concatenate([r[1] for r in requests])
         result = self.flow.predict(
             self.images,
-            np.full(len(ids), host),
+            np.concatenate([np.full(len(r[1]), r[0]) for r in requests]),
             np.full(len(ids), target),
             self.graph.centre[ids],
-            guesses,
+            np.concatenate([r[2] for r in requests]),
         )
-        keep = result.confidence > MIN_CONFIDENCE
+        start = 0
+        for host, host_ids, guesses in requests:
+            part = slice(start, start + len(host_ids))
+            start = part.stop
+            self._place_edges(
+                host, target, host_ids, guesses, result.targets[part], result.confidence[part]
+            )
+
+    def _place_edges(
+        self,
+        host: int,
+        target: int,
+        ids: np.ndarray,
+        guesses: np.ndarray,
+        flow: np.ndarray,
+        confidence: np.ndarray,
+    ) -> None:
+        """(Re)place the batch of measured edges ``host`` -> ``target``."""
+        keep = confidence > MIN_CONFIDENCE
         if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
-            for k, p in zip(ids[keep], result.targets[keep], strict=True):
+            for k, p in zip(ids[keep], flow[keep], strict=True):
                 self._last_flow[int(k)] = p
         name = f"e{host}-{target}"
         if keep.sum() < MIN_EDGES:
@@ -559,9 +585,7 @@ class Tracker:
                 self.backend.remove(name)
                 self.graph.edges.pop(name, None)
             return
-        edge_set = EdgeSet(
-            host, target, ids[keep], guesses[keep], result.targets[keep], result.confidence[keep]
-        )
+        edge_set = EdgeSet(host, target, ids[keep], guesses[keep], flow[keep], confidence[keep])
         t = time.perf_counter()
         self.graph.edges[name] = edge_set
         self.backend.set_edges(
@@ -575,7 +599,7 @@ class Tracker:
 
     def _repredict(self, n: int, threshold: float = 1.5) -> bool:
         """Re-measure the newest frame's edge sets whose reprojection moved; True if any did."""
-        changed = False
+        requests = []
         pose = self.backend.pose(n)
         for edge_set in [e for e in self.graph.edges.values() if e.target == n]:
             ids = edge_set.patches
@@ -585,11 +609,11 @@ class Tracker:
                 guesses = np.where(
                     (valid & self._inside(reproj))[:, None], reproj, edge_set.guesses
                 )
-                t = time.perf_counter()
-                self._measure_edges(edge_set.host, n, ids, guesses)
-                self.stats.timings["flow"] += time.perf_counter() - t
-                changed = True
-        return changed
+                requests.append((edge_set.host, ids, guesses))
+        t = time.perf_counter()
+        self._measure_edges(n, requests)
+        self.stats.timings["flow"] += time.perf_counter() - t
+        return bool(requests)
 
     def _manage_keyframes(self) -> None:
         """DPVO's rule: drop the frame whose neighbours moved less than the threshold."""
