@@ -49,7 +49,7 @@ def build(kind: str, seed: int = 0):
             zero = np.zeros((PATCHES, 2))
             exact = reprojection_residuals(poses[i], poses[j], depths[i], CALIB, pixels[i], zero)
             edges = PairEdges(CALIB, np.arange(PATCHES), pixels[i], exact[0], np.ones(PATCHES))
-            backend.set_edges(f"e{i}-{j}", BatchKind.WINDOW, i, j, edges)
+            backend.set_edges(BatchKind.WINDOW, j, [(f"e{i}-{j}", i, edges)])
     return backend, poses, depths
 
 

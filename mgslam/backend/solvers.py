@@ -141,15 +141,17 @@ class GraphBackend:
             self.registry.add(name, kind, factors, meta=dict(meta or {}))
 
     def set_edges(
-        self, name: str, kind: BatchKind, host: int, target: int, edges: PairEdges
+        self, kind: BatchKind, target: int, batches: Iterable[tuple[str, int, PairEdges]]
     ) -> None:
-        """Add or replace the batch ``name`` of reprojection edges from ``host`` into ``target``."""
-        batch = EdgeBatch(host, target, edges)
-        self.edge_batches[name] = batch
-        self.set_batch(name, kind, [self._edge_factor(batch)], {"host": host, "target": target})
+        """Add or replace batches ``(name, host, edges)`` of reprojection edges into ``target``."""
+        named = [(name, EdgeBatch(host, target, edges)) for name, host, edges in batches]
+        factors = self._edge_factors([batch for _, batch in named])
+        for (name, batch), factor in zip(named, factors, strict=True):
+            self.edge_batches[name] = batch
+            self.set_batch(name, kind, [factor], {"host": batch.host, "target": target})
 
-    def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
-        return make_pair_factor(X(batch.host), X(batch.target), D(batch.host), batch.edges)
+    def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
+        return [make_pair_factor(X(b.host), X(b.target), D(b.host), b.edges) for b in batches]
 
     def freeze(self, name: str) -> None:
         self.registry.freeze(name)
@@ -194,9 +196,6 @@ class ISAM2Backend(GraphBackend):
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
         self._batches_relinearized = 0  # scheduled since the last update
-
-    def _edge_factor(self, batch: EdgeBatch) -> gtsam.NonlinearFactor:
-        return self._edge_factors([batch])[0]
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         """The batches' quadratics at the current estimate, built together, in containers."""
@@ -261,7 +260,7 @@ class ISAM2Backend(GraphBackend):
         """Freeze a batch at a fresh linearization (frozen batches are rarely revisited)."""
         batch = self.edge_batches.get(name)
         if batch is not None and not self.registry.is_pending(name) and self._moved(batch):
-            self.registry.relinearize(name, [self._edge_factor(batch)])
+            self.registry.relinearize(name, self._edge_factors([batch]))
         super().freeze(name)
 
     def _isam_update(self) -> tuple[gtsam.ISAM2Result, int, int]:

@@ -40,9 +40,13 @@ class RandomSampler:
         xs = self.rng.integers(b, w - b, size=n)
         ys = self.rng.integers(b, h - b, size=n)
         if self.oversample > 1:
-            grey = image.mean(axis=2) if image.ndim == 3 else image.astype(np.float64)
-            gx = np.abs(grey[ys, np.minimum(xs + 2, w - 1)] - grey[ys, np.maximum(xs - 2, 0)])
-            gy = np.abs(grey[np.minimum(ys + 2, h - 1), xs] - grey[np.maximum(ys - 2, 0), xs])
+
+            def grey(y: np.ndarray, x: np.ndarray) -> np.ndarray:  # only where it is needed
+                values = image[y, x].astype(np.float64)
+                return values.mean(axis=-1) if image.ndim == 3 else values
+
+            gx = np.abs(grey(ys, np.minimum(xs + 2, w - 1)) - grey(ys, np.maximum(xs - 2, 0)))
+            gy = np.abs(grey(np.minimum(ys + 2, h - 1), xs) - grey(np.maximum(ys - 2, 0), xs))
             keep = np.argsort(-(gx + gy), kind="stable")[:count]
             xs, ys = xs[keep], ys[keep]
         return np.stack([xs, ys], axis=1).astype(np.float64)

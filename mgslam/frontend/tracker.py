@@ -97,7 +97,7 @@ class Tracker:
         self.calib = intrinsics.vector
         self.backend = backend
         self.flow = flow
-        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame alignment of live patches
+        self.coarse = LKFlow(window=15, levels=3)  # frame-to-frame alignment of live patches
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
@@ -180,9 +180,8 @@ class Tracker:
             np.asarray(confidences)[keep],
         )
         self.graph.edges[name] = EdgeSet(host, target, ids, flow, flow, conf, name=name)
-        self.backend.set_edges(
-            name, BatchKind.LOOP, host, target, self._pair_edges(ids, flow, conf)
-        )
+        edges = self._pair_edges(ids, flow, conf)
+        self.backend.set_edges(BatchKind.LOOP, target, [(name, host, edges)])
         return name
 
     def optimize_global(self, iterations: int = 3) -> None:
@@ -457,21 +456,22 @@ class Tracker:
         self.records.append(FrameRecord(frame.timestamp, n, path=frame.path))
         self.graph.frames.append(n)
         self.backend.add_pose(n, pose)
-        start_guess = {
-            int(k): coarse.targets[r] for r, k in enumerate(live) if coarse.confidence[r] > 0
-        }
         t2 = time.perf_counter()
         self._last_flow = {}
+        # every live patch into the new frame: the coarse track where it has one, else its
+        # reprojection
+        ids = np.concatenate([self.graph.patches_of(h) for h in hosts]).astype(np.int64)
+        guesses, valid = self._reproject(ids, self.backend.depths(ids), pose)
+        tracked = coarse.confidence > 0
+        row = {int(k): r for r, k in enumerate(ids)}
+        guesses[[row[int(k)] for k in live[tracked]]] = coarse.targets[tracked]
+        keep = valid & self._inside(guesses)
+        owner = self.graph.host[ids]
         requests = []
         for h in hosts:
-            ids = self.graph.patches_of(h)
-            if len(ids) == 0:
-                continue
-            reproj, valid = self._reproject(ids, self.backend.depths(ids), pose)
-            g = np.array([start_guess.get(int(k), reproj[r]) for r, k in enumerate(ids)])
-            inside = valid & self._inside(g)
-            if inside.sum() >= MIN_EDGES:
-                requests.append((h, ids[inside], g[inside]))
+            sel = keep & (owner == h)
+            if sel.sum() >= MIN_EDGES:
+                requests.append((h, ids[sel], guesses[sel]))
         self._measure_edges(n, requests)
         timings["flow"] += time.perf_counter() - t2
         self._add_frame_patches(frame, n)
@@ -557,44 +557,30 @@ class Tracker:
             self.graph.centre[ids],
             np.concatenate([r[2] for r in requests]),
         )
-        start = 0
+        t = time.perf_counter()
+        start, placed = 0, []
+        newest = target == self.graph.frames[-1]
         for host, host_ids, guesses in requests:
             part = slice(start, start + len(host_ids))
             start = part.stop
-            self._place_edges(
-                host, target, host_ids, guesses, result.targets[part], result.confidence[part]
+            flow, confidence = result.targets[part], result.confidence[part]
+            keep = confidence > MIN_CONFIDENCE
+            if newest:  # positions in the newest frame start the next one
+                self._last_flow.update(zip(host_ids[keep].tolist(), flow[keep], strict=True))
+            name = f"e{host}-{target}"
+            if keep.sum() < MIN_EDGES:
+                if name in self.backend.registry:
+                    self.backend.remove(name)
+                    self.graph.edges.pop(name, None)
+                continue
+            edges = EdgeSet(
+                host, target, host_ids[keep], guesses[keep], flow[keep], confidence[keep]
             )
-
-    def _place_edges(
-        self,
-        host: int,
-        target: int,
-        ids: np.ndarray,
-        guesses: np.ndarray,
-        flow: np.ndarray,
-        confidence: np.ndarray,
-    ) -> None:
-        """(Re)place the batch of measured edges ``host`` -> ``target``."""
-        keep = confidence > MIN_CONFIDENCE
-        if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
-            for k, p in zip(ids[keep], flow[keep], strict=True):
-                self._last_flow[int(k)] = p
-        name = f"e{host}-{target}"
-        if keep.sum() < MIN_EDGES:
-            if name in self.backend.registry:
-                self.backend.remove(name)
-                self.graph.edges.pop(name, None)
-            return
-        edge_set = EdgeSet(host, target, ids[keep], guesses[keep], flow[keep], confidence[keep])
-        t = time.perf_counter()
-        self.graph.edges[name] = edge_set
-        self.backend.set_edges(
-            name,
-            BatchKind.WINDOW,
-            host,
-            target,
-            self._pair_edges(edge_set.patches, edge_set.targets, edge_set.weights),
-        )
+            self.graph.edges[name] = edges
+            placed.append(
+                (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
+            )
+        self.backend.set_edges(BatchKind.WINDOW, target, placed)
         self.stats.timings["factors"] += time.perf_counter() - t
 
     def _repredict(self, n: int, threshold: float = 1.5) -> bool:
