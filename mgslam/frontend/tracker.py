@@ -97,7 +97,7 @@ class Tracker:
         self.calib = intrinsics.vector
         self.backend = backend
         self.flow = flow
-        self.coarse = LKFlow(window=15, levels=3)  # frame-to-frame alignment of live patches
+        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame alignment of live patches
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
