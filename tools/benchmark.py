@@ -15,7 +15,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
+from mgslam.config import parse_override
 from mgslam.errors import MgslamError
 from mgslam.eval.benchmark import (
     SYSTEMS,
@@ -63,8 +65,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--colmap-stride", type=_positive, default=5, help="without our keyframes")
     p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (trial i: seed + i)")
     p.add_argument("--json", type=Path, help="also write every trial's figures here")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key of ours, e.g. --set mapping.final_seconds=60",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p.parse_args(argv)
+
+
+def _flat_override(text: str) -> tuple[str, Any]:
+    """``a.b=value`` as ("a.b", parsed value)."""
+    key, node = [], parse_override(text)
+    while isinstance(node, dict):
+        (name, node), = node.items()
+        key.append(name)
+    return ".".join(key), node
 
 
 def config_from(args: argparse.Namespace) -> BenchConfig:
@@ -88,6 +106,7 @@ def config_from(args: argparse.Namespace) -> BenchConfig:
         sequences=sequences,
         systems=systems,
         trials=args.trials or (1 if args.quick else 5),
+        overrides=tuple(_flat_override(text) for text in args.set),
         max_frames=frames,
         width=width,
         height=height,

@@ -385,6 +385,7 @@ class BenchConfig:
     colmap_features: int = 4096
     seed: int = 0
     progress: bool = True
+    overrides: tuple[tuple[str, Any], ...] = ()  # config keys of ours: ("a.b", value)
 
 
 def _specs(
@@ -411,6 +412,7 @@ def _specs(
                         keyframes=(keyframes or {}).get((seq.name, trial)),
                         colmap_stride=cfg.colmap_stride,
                         colmap_features=cfg.colmap_features,
+                        overrides=cfg.overrides,
                     )
                 )
     return out
