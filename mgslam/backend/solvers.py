@@ -215,7 +215,14 @@ class ISAM2Backend(GraphBackend):
         return factors
 
     def _moved(self, batch: EdgeBatch, cache: dict[int, np.ndarray] | None = None) -> bool:
-        """Whether the batch's poses or depths moved past the thresholds since linearization.
+        """Whether the batch's relative pose (host in target) or depths moved past the
+        thresholds since linearization.
+
+        Moving host and target together needs no relinearization: the edges' errors depend on
+        the relative pose only, so their right-perturbation Jacobians are unchanged, and the
+        linear container's error is unchanged too, because the Jacobians annihilate that
+        motion's local coordinates (exactly, with gtsam's Expmap chart). A loop correction
+        moves long stretches of the trajectory nearly rigidly.
 
         ``cache`` holds current pose matrices (keyed by X) and depth vectors (keyed by D)."""
         assert batch.linear_point is not None
@@ -228,16 +235,17 @@ class ISAM2Backend(GraphBackend):
             return cache[key]
 
         m_host, m_target, depths = batch.linear_point
-        limit = self.relinearize_threshold
-        for old, i in ((m_host, batch.host), (m_target, batch.target)):
-            new = current(X(i), True)
-            # |R_old - R_new|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
-            if np.linalg.norm(old[:3, :3] - new[:3, :3]) > np.sqrt(2) * limit:
-                return True
-            if np.linalg.norm(old[:3, 3] - new[:3, 3]) > limit:
-                return True
         change = np.abs(current(D(batch.host), False) - depths)
-        return bool(change.max() > self.depth_relinearize_threshold)
+        if change.max() > self.depth_relinearize_threshold:
+            return True
+        old = np.linalg.solve(m_target, m_host)
+        new = np.linalg.solve(current(X(batch.target), True), current(X(batch.host), True))
+        limit = self.relinearize_threshold
+        # |R_old - R_new|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
+        return bool(
+            np.linalg.norm(old[:3, :3] - new[:3, :3]) > np.sqrt(2) * limit
+            or np.linalg.norm(old[:3, 3] - new[:3, 3]) > limit
+        )
 
     def relinearize(self, kinds: Iterable[BatchKind] | None = None) -> int:
         """Schedule the relinearization of moved edge batches of ``kinds`` (default: all)."""
