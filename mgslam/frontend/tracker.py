@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import cv2
@@ -273,8 +273,9 @@ class Tracker:
         self._init_buffer = []
         self._initialize_step(frame, grey)
 
-    def _mark_lost(self, frames) -> None:
-        self.stats.lost.extend(f for f in sorted(frames) if f not in self.stats.lost)
+    def _mark_lost(self, frames: Iterable[int]) -> None:
+        known = set(self.stats.lost)
+        self.stats.lost.extend(f for f in sorted(frames) if f not in known)
 
     def _close_segment(self) -> None:
         """A new segment starts: freeze the old one and hand its keyframes on."""
