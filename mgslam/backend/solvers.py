@@ -180,8 +180,8 @@ class ISAM2Backend(GraphBackend):
     Each edge batch enters ISAM2 as the Gauss-Newton quadratic of its edges (a HessianFactor in
     a LinearContainerFactor), computed with the vectorized analytic Jacobians; the dense
     2n x (12 + m) Jacobian of the nonlinear pair factor never reaches ISAM2's elimination. A batch
-    is relinearized when the estimate of its host pose, target pose or depths has moved past the
-    relinearization thresholds since its linearization: window batches after every update, the
+    is relinearized when the host-to-target relative pose or the depths have moved past the
+    relinearization thresholds since its linearization (see ``_moved``): window batches after every update, the
     others when ``relinearize`` asks (after a loop closure). That is ISAM2's fluid
     relinearization, done per batch in numpy instead of per factor through Python callbacks.
     """
