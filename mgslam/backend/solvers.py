@@ -181,9 +181,10 @@ class ISAM2Backend(GraphBackend):
     a LinearContainerFactor), computed with the vectorized analytic Jacobians; the dense
     2n x (12 + m) Jacobian of the nonlinear pair factor never reaches ISAM2's elimination. A batch
     is relinearized when the host-to-target relative pose or the depths have moved past the
-    relinearization thresholds since its linearization (see ``_moved``): window batches after every update, the
-    others when ``relinearize`` asks (after a loop closure). That is ISAM2's fluid
-    relinearization, done per batch in numpy instead of per factor through Python callbacks.
+    relinearization thresholds since its linearization (see ``_moved``): window batches after
+    every update, the others when ``relinearize`` asks (after a loop closure). That is ISAM2's
+    fluid relinearization, done per batch in numpy instead of per factor through Python
+    callbacks.
     """
 
     def __post_init__(self) -> None:
