@@ -68,12 +68,12 @@ class GraphBackend:
         self.edge_batches: dict[str, EdgeBatch] = {}
         self._patch_host = np.zeros(0, dtype=np.int64)
         self._patch_slot = np.zeros(0, dtype=np.int64)
-        self._pose_frames: list[int] = []
+        self._new_poses: list[int] = []  # added since the last update
 
     # variables --------------------------------------------------------------------------------
     def add_pose(self, i: int, pose: np.ndarray) -> None:
         self._insert(X(i), gtsam.Pose3(np.asarray(pose, dtype=np.float64)))
-        self._pose_frames.append(int(i))
+        self._new_poses.append(int(i))
 
     def add_depths(self, host: int, patch_ids: np.ndarray, inv_depths: np.ndarray) -> None:
         """The inverse-depth vector of frame ``host``'s patches ``patch_ids`` (in slot order)."""
@@ -197,6 +197,8 @@ class ISAM2Backend(GraphBackend):
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
         self._batches_relinearized = 0  # scheduled since the last update
+        self._groups = gtsam.KeyGroupMap()  # see _ordering
+        self._last_group: int | None = None  # the pose in the last group
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         """The batches' quadratics at the current estimate, built together, in containers."""
@@ -288,13 +290,18 @@ class ISAM2Backend(GraphBackend):
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
         a dense factor on its host and targets, the Schur complement), then poses, the newest
         last. Left to itself, COLAMD counts a 96-vector as one variable and may put depth
-        vectors into large separators."""
-        groups = gtsam.KeyGroupMap()
-        for i in self._pose_frames:
-            groups.insert2(X(i), 1)
-        if self._pose_frames:
-            groups.insert2(X(self._pose_frames[-1]), 2)
-        return groups
+        vectors into large separators. The map grows by one pose per new pose."""
+        if self._new_poses:
+            if self._last_group is not None:
+                self._groups.erase(X(self._last_group))
+                self._groups.insert2(X(self._last_group), 1)
+            *older, newest = self._new_poses
+            for i in older:
+                self._groups.insert2(X(i), 1)
+            self._groups.insert2(X(newest), 2)
+            self._last_group = newest
+            self._new_poses = []
+        return self._groups
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:
         """Solve with the pending changes, then up to ``extra_iterations`` rounds of
