@@ -61,23 +61,29 @@ mapping:
   enabled: true
   window: 7
   iterations: 10            # window training steps per keyframe (CPU: each step renders once)
-  final_iterations: 100     # refinement steps over all keyframes after tracking
+  final_iterations: 100     # refinement steps over all keyframes after tracking (final_seconds 0)
   ssim_weight: 0.2
   scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
   scale_weight: 1.0
   prune_opacity: 0.005
-  # learning rates as SplaTAM's mapping; means relative to the median scene depth
-  # (SplaTAM's 1e-4 m at Replica's ~2.5 m)
-  lr_means: 4.0e-5
+  # learning rates: SplaTAM's for quaternions and opacities; means (relative to the median
+  # scene depth), scales and colours 4-5x SplaTAM's, since a CPU affords far fewer steps
+  # (measured on the synthetic loop: +1.5 dB non-keyframe PSNR at the same time budget)
+  lr_means: 2.0e-4
   lr_quats: 0.001
-  lr_scales: 0.001
+  lr_scales: 0.005
   lr_opacity: 0.05
-  lr_colours: 0.0025
+  lr_colours: 0.01
   train_downscale: 2        # window training renders at 1/k resolution (CPU time)
-  final_downscale: 1        # final refinement resolution (1: full)
+  final_seconds: 400.0      # final refinement budget in seconds (0: final_iterations steps)
+  final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
+  final_fine_fraction: 0.25 # ... then this last fraction of the budget at full resolution
   seed_stride: 4            # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
+  seed_depth_ratio: 0.0     # >0: seed depths linear between patches only where their depths
+                            # differ less than this ratio, else nearest (0: always linear;
+                            # 1.25 measured no better on the synthetic loop)
   sampler_cells_x: 8        # render-guided sampling: grid cells across the image
   sampler_cells_y: 6
   sampler_radius: 8         # px suppressed around each chosen centre

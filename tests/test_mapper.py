@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +50,7 @@ def _depth(sequence: Path, i: int) -> np.ndarray:
 
 def _config(**over: object) -> dict:
     cfg = dict(load_config("default", [], [])["mapping"])
-    cfg.update(train_downscale=1, iterations=10, final_iterations=15)
+    cfg.update(train_downscale=1, iterations=10, final_iterations=15, final_seconds=0.0)
     cfg.update(over)
     return cfg
 
@@ -69,6 +70,50 @@ def test_patch_gaussians_back_project_to_their_pixels() -> None:
     np.testing.assert_allclose(cam[:, 2], [2.0, 4.0], atol=1e-5)
     np.testing.assert_allclose(scales[0].numpy(), [2 / 60, 2 / 60, 2 / 60], rtol=1e-5)
     assert colours[0].tolist() == [1.0, 0.0, 0.0]
+
+
+def test_seed_depths_do_not_float_across_depth_discontinuities() -> None:
+    from mgslam.mapping.seeding import interpolate_depth
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 100, (200, 2))
+    depth = np.where(xy[:, 0] < 50, 1.0, 4.0) + 0.01 * xy[:, 1]  # a near box before a wall
+    query = rng.uniform(5, 95, (1000, 2))
+    between = (2.05, 3.95)
+    smooth = interpolate_depth(xy, depth, query)  # plain linear interpolation
+    aware = interpolate_depth(xy, depth, query, max_ratio=1.25)
+    assert ((smooth > between[0]) & (smooth < between[1])).sum() > 10
+    assert ((aware > between[0]) & (aware < between[1])).sum() == 0
+    # on one smooth surface both are the linear interpolation of inverse depth
+    flat = 2.0 + 0.001 * xy[:, 0]
+    np.testing.assert_allclose(
+        interpolate_depth(xy, flat, query, 1.25), interpolate_depth(xy, flat, query)
+    )
+
+
+def test_separable_ssim_matches_the_2d_gaussian_window() -> None:
+    import torch.nn.functional as F  # noqa: N812
+
+    from mgslam.mapping.losses import ssim
+
+    g = torch.Generator().manual_seed(0)
+    a = torch.rand(40, 50, 3, generator=g)
+    b = (a + 0.2 * torch.rand(40, 50, 3, generator=g)).clamp(0, 1)
+    t = torch.arange(11, dtype=torch.float32) - 5
+    w1 = torch.exp(-(t**2) / (2 * 1.5**2))
+    w1 = w1 / w1.sum()
+    w = (w1[:, None] * w1[None, :]).expand(3, 1, 11, 11)
+    x, y = a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None]
+
+    def blur(z: torch.Tensor) -> torch.Tensor:
+        return F.conv2d(z, w, groups=3)
+
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    ref = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+    assert float(ssim(a, b)) == pytest.approx(float(ref.mean()), abs=1e-5)
+    assert float(ssim(a, a)) == pytest.approx(1.0, abs=1e-5)
 
 
 def test_follow_poses_moves_anchored_gaussians_rigidly() -> None:
@@ -165,6 +210,11 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(sequence: Path
     s = mapper.summary()
     assert s["keyframes"] == 3 and s["gaussians"] > 500 and s["window_updates"] >= 1
     assert s["final_steps"] == 15 and s["keyframe_psnr"] > 18.0
+    # a refinement budget in seconds: it stops on time, coarse phase then full resolution
+    before = mapper.stats.final_steps
+    t = time.perf_counter()
+    mapper.refine(0, seconds=1.0)
+    assert time.perf_counter() - t < 5.0 and mapper.stats.final_steps > before
     # a frame it never saw renders close to the image
     out = render_snapshot(mapper.snapshot(), frames[4].gt_pose, frames[4].intrinsics)
     from mgslam.mapping.losses import psnr

@@ -12,24 +12,36 @@ _C1 = 0.01**2
 _C2 = 0.03**2
 
 
-def _window(size: int, sigma: float, channels: int, dtype: torch.dtype) -> Tensor:
+def _window(size: int, sigma: float, channels: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """The separable Gaussian window: (C, 1, 1, size) and (C, 1, size, 1) kernels."""
     x = torch.arange(size, dtype=dtype) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
     g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
+    row = g.reshape(1, 1, 1, size).expand(channels, 1, 1, size).contiguous()
+    return row, row.reshape(channels, 1, size, 1)
+
+
+def _blur(x: Tensor, window: tuple[Tensor, Tensor]) -> Tensor:
+    c = x.shape[1]
+    return F.conv2d(F.conv2d(x, window[0], groups=c), window[1], groups=c)
 
 
 def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
-    """Mean SSIM of two (H, W, C) images in [0, 1] (Gaussian window, as 3DGS; valid region)."""
+    """Mean SSIM of two (H, W, C) images in [0, 1] (Gaussian window, as 3DGS; valid region).
+
+    The 2D window is applied as two 1D convolutions (it is separable).
+    """
     x = a.permute(2, 0, 1)[None]
     y = b.permute(2, 0, 1)[None]
     c = x.shape[1]
-    w = _window(size, sigma, c, a.dtype)
-    mu_x = F.conv2d(x, w, groups=c)
-    mu_y = F.conv2d(y, w, groups=c)
-    sxx = F.conv2d(x * x, w, groups=c) - mu_x**2
-    syy = F.conv2d(y * y, w, groups=c) - mu_y**2
-    sxy = F.conv2d(x * y, w, groups=c) - mu_x * mu_y
+    # the five local moments in one pass: x, y, x^2, y^2, xy stacked along channels
+    stats = _blur(
+        torch.cat([x, y, x * x, y * y, x * y], dim=1), _window(size, sigma, 5 * c, a.dtype)
+    )
+    mu_x, mu_y, exx, eyy, exy = stats.split(c, dim=1)
+    sxx = exx - mu_x**2
+    syy = eyy - mu_y**2
+    sxy = exy - mu_x * mu_y
     num = (2 * mu_x * mu_y + _C1) * (2 * sxy + _C2)
     den = (mu_x**2 + mu_y**2 + _C1) * (sxx + syy + _C2)
     return (num / den).mean()

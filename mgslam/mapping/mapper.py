@@ -5,6 +5,12 @@ mapper needs (image, patch centres and inverse depths, the backend's current key
 into a queue, so tracking never waits for training. When the worker falls behind it adds every
 queued keyframe and trains once on the newest window. Poses always come from the backend; a
 keyframe whose estimate changed (a loop closure) carries its Gaussians along.
+
+Time on a CPU is the limit (each step renders once), so window training renders at
+1/``train_downscale`` resolution and the final refinement has a budget in seconds: random
+keyframes at 1/``final_downscale`` resolution first, full resolution for its last
+``final_fine_fraction`` (coarse to fine; additions to the paper, which only says "several
+iterations").
 """
 
 from __future__ import annotations
@@ -170,7 +176,11 @@ class Mapper:
         self._raise_worker_error()
         if poses:
             self._update_poses(poses)
-        self.refine(self.cfg["final_iterations"], progress=progress)
+        self.refine(
+            int(self.cfg["final_iterations"]),
+            float(self.cfg.get("final_seconds", 0.0)),
+            progress=progress,
+        )
 
     # rendering --------------------------------------------------------------------------------
     def snapshot(self) -> MapSnapshot:
@@ -238,17 +248,19 @@ class Mapper:
             self.stats.moved_by_pose_updates += self.map.follow_poses(self.poses, poses)
         self.poses.update({k: np.asarray(v, dtype=np.float64) for k, v in poses.items()})
 
+    def _resize(self, image: np.ndarray, factor: int) -> torch.Tensor:
+        """RGB uint8 image at 1/``factor`` resolution as (H, W, 3) float in [0, 1]."""
+        intr = scaled_intrinsics(self.intr, factor)
+        img = (
+            image
+            if factor <= 1
+            else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+        )
+        return torch.as_tensor(img, dtype=torch.float32) / 255.0
+
     def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
-        out = {}
-        for f in {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}:
-            intr = scaled_intrinsics(self.intr, f)
-            img = (
-                image
-                if f <= 1
-                else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
-            )
-            out[f] = torch.as_tensor(img, dtype=torch.float32) / 255.0
-        return out
+        factors = {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}
+        return {f: self._resize(image, f) for f in factors}
 
     def _add_keyframe(self, job: _Job) -> None:
         pose = self.poses[job.frame]
@@ -282,12 +294,18 @@ class Mapper:
         h, w = self.intr.height, self.intr.width
         wanted = np.ones((h, w), dtype=bool)
         if len(self.map):
-            out = render_snapshot(self.snapshot(), pose, self.intr, self.background)
-            err = (out.rgb - view.images[1]).abs().mean(-1)
-            wanted = (out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])
-            wanted = wanted.numpy()
+            # where the map renders badly, judged at the window training's resolution
+            f = int(self.cfg["train_downscale"])
+            intr = scaled_intrinsics(self.intr, f)
+            out = render_snapshot(self.snapshot(), pose, intr, self.background)
+            err = (out.rgb - view.images[f]).abs().mean(-1)
+            bad = ((out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])).numpy()
+            rows = np.minimum(np.arange(h) // f, bad.shape[0] - 1)
+            cols = np.minimum(np.arange(w) // f, bad.shape[1] - 1)
+            wanted = bad[rows[:, None], cols[None, :]]
         xy, depth = self._depth_samples(view, pose)
-        return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride)
+        ratio = float(self.cfg.get("seed_depth_ratio", 0.0))
+        return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride, ratio)
 
     def _depth_samples(self, view: _View, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels and depths of this keyframe's patches and of recent keyframes' patches."""
@@ -331,33 +349,63 @@ class Mapper:
         self.stats.window_updates += 1
         self.stats.window_steps += steps
 
-    def refine(self, iterations: int, progress: bool = False) -> None:
-        """Final refinement: ``iterations`` steps over random keyframes of the whole map."""
-        if not self.views or iterations <= 0:
+    def refine(self, iterations: int, seconds: float = 0.0, progress: bool = False) -> None:
+        """Final refinement over random keyframes of the whole map, coarse to fine.
+
+        The budget is ``seconds`` of wall time when positive, else ``iterations`` steps. The
+        first ``1 - final_fine_fraction`` of it trains at 1/``final_downscale`` resolution, the
+        rest at full resolution.
+        """
+        if not self.views or (iterations <= 0 and seconds <= 0):
             return
         t = time.perf_counter()
-        self._optimize(self.views, iterations, int(self.cfg["final_downscale"]), progress)
+        fine = float(self.cfg.get("final_fine_fraction", 1.0))
+        coarse = int(self.cfg["final_downscale"])
+        phases = [(coarse, 1.0 - fine), (1, fine)] if coarse > 1 else [(1, 1.0)]
+        bar = tqdm(
+            total=round(seconds) if seconds > 0 else iterations,
+            desc="map refinement",
+            unit="s" if seconds > 0 else "step",
+            disable=not progress,
+            file=sys.stderr,
+        )
+        done = 0
+        for factor, share in phases:
+            if share <= 0:
+                continue
+            if seconds > 0:
+                done += self._optimize(self.views, None, factor, bar, seconds * share)
+            else:
+                done += self._optimize(self.views, round(iterations * share), factor, bar)
+        bar.close()
         self.stats.final_s += time.perf_counter() - t
-        self.stats.final_steps += iterations
+        self.stats.final_steps += done
         self.stats.keyframe_psnr = self.keyframe_psnr()
 
     def _optimize(
-        self, views: list[_View], steps: int, downscale: int, progress: bool = False
-    ) -> None:
+        self,
+        views: list[_View],
+        steps: int | None,
+        downscale: int,
+        bar: Any = None,
+        seconds: float | None = None,
+    ) -> int:
+        """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time; returns the
+        number of steps taken."""
         intr = scaled_intrinsics(self.intr, downscale)
         K = torch.as_tensor(intr.K, dtype=torch.float32)  # noqa: N806
         c = self.cfg
         unit = self.scene_depth or 1.0
         order: list[int] = []
-        bar = tqdm(
-            total=steps, desc="map refinement", unit="step", disable=not progress, file=sys.stderr
-        )
-        for _ in range(steps):
+        start = time.perf_counter()
+        last = start
+        done = 0
+        while len(self.map) and (steps is None or done < steps):
+            if seconds is not None and time.perf_counter() - start >= seconds:
+                break
             if not order:
                 order = list(self.rng.permutation(len(views)))
             view = views[order.pop()]
-            if len(self.map) == 0:
-                break
             params = self.map.leaves()
             act = self.map.activated(params)
             out = render(
@@ -375,23 +423,36 @@ class Mapper:
             loss.backward()
             with self._lock:
                 self.map.step()
-            bar.update(1)
-        bar.close()
+            done += 1
+            if bar is not None:
+                now = time.perf_counter()
+                bar.update(now - last if seconds is not None else 1)
+                last = now
         with self._lock:
             self.stats.pruned += self.map.prune(c["prune_opacity"])
+        return done
 
-    def keyframe_psnr(self, downscale: int | None = None) -> float | None:
-        """Mean PSNR of the map rendered at the keyframes it was trained on."""
+    def keyframe_psnr(self, downscale: int = 2, most: int = 12) -> float | None:
+        """Mean PSNR of the map rendered at (at most ``most``, evenly spread) keyframes it was
+        trained on, at 1/``downscale`` resolution."""
         if not self.views or len(self.map) == 0:
             return None
-        f = int(self.cfg["final_downscale"]) if downscale is None else downscale
         snap = self.snapshot()
-        intr = scaled_intrinsics(self.intr, f)
+        intr = scaled_intrinsics(self.intr, downscale)
+        pick = np.unique(np.linspace(0, len(self.views) - 1, min(most, len(self.views))).round())
         values = []
-        for view in self.views:
+        for i in pick.astype(int):
+            view = self.views[i]
+            image = view.images.get(downscale)
+            if image is None:
+                image = self._images_at(view, downscale)
             out = render_snapshot(snap, self.poses[view.frame], intr, self.background)
-            values.append(psnr(out.rgb.clamp(0, 1), view.images[f]))
+            values.append(psnr(out.rgb.clamp(0, 1), image))
         return float(np.mean(values))
+
+    def _images_at(self, view: _View, factor: int) -> torch.Tensor:
+        full = (view.images[1].numpy() * 255).round().astype(np.uint8)
+        return self._resize(full, factor)
 
 
 MAP_NAME = "map.ply"
@@ -410,6 +471,7 @@ def finish_map(
     poses = tracker.keyframe_poses(sorted(set(mapper._submitted) & set(tracker.graph.frames)))
     if not refine:
         mapper.cfg["final_iterations"] = 0
+        mapper.cfg["final_seconds"] = 0.0
     mapper.finish(poses if tracker.initialized else None, progress=progress)
     stats = mapper.summary()
     stats["finish_s"] = time.perf_counter() - t

@@ -212,7 +212,7 @@ def _chunks(count: Tensor, budget: int) -> list[Tensor]:
 # so a whole block's powers are one matrix product of the pixels' monomials (S, 6) with the
 # intersections' coefficients (T, 6, K), and the backward's sums over pixels are the transpose.
 
-KEEP_SLOTS = 24_000_000  # forward blocks up to this many slots are kept for the backward
+KEEP_SLOTS = 64_000_000  # forward blocks up to this many slots (~0.6 GB) are kept for the backward
 _FAR = 1e4  # power of padded slots (alpha exactly 0)
 
 

@@ -5,14 +5,16 @@ mu = R [(x - cx) / (d^-1 fx), (y - cy) / (d^-1 fy), 1 / d^-1] + t; scales (z/fx,
 2z/(fx+fy)) with z the depth make the Gaussian one pixel wide in its keyframe; colour of the
 centre pixel. Grid seeds (an addition: 96 patches per keyframe leave most pixels empty) sit on
 a regular pixel grid where the map renders badly, at a depth interpolated (in inverse depth,
-piecewise linearly; nearest outside the samples' hull) from the tracked patches visible there.
+piecewise linearly; nearest across depth discontinuities and outside the samples' hull) from the
+tracked patches visible there.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+from scipy.interpolate import NearestNDInterpolator
+from scipy.spatial import Delaunay
 
 from mgslam.camera import Intrinsics
 
@@ -62,21 +64,43 @@ def patch_gaussians(
 
 
 def interpolate_depth(
-    sample_xy: np.ndarray, sample_depth: np.ndarray, query_xy: np.ndarray
+    sample_xy: np.ndarray,
+    sample_depth: np.ndarray,
+    query_xy: np.ndarray,
+    max_ratio: float = 0.0,
 ) -> np.ndarray:
-    """Depth at ``query_xy`` from scattered samples, linear in inverse depth."""
+    """Depth at ``query_xy`` from scattered samples, linear in inverse depth.
+
+    Linear inside a triangle of the samples' Delaunay triangulation whose corners' depths are
+    within ``max_ratio`` of each other (any, where ``max_ratio`` <= 0); across a depth
+    discontinuity (and outside the hull) the nearest sample's depth, so no seed floats between a
+    near object and the wall behind it.
+    """
     inv = 1.0 / sample_depth
+    if max_ratio <= 0:
+        max_ratio = np.inf  # plain linear interpolation
+    out = np.full(len(query_xy), np.nan)
     if len(sample_xy) >= 4:
         try:
-            linear = LinearNDInterpolator(sample_xy, inv)(query_xy)
+            tri = Delaunay(sample_xy)
         except Exception:  # degenerate (collinear) samples
-            linear = np.full(len(query_xy), np.nan)
-    else:
-        linear = np.full(len(query_xy), np.nan)
-    missing = ~np.isfinite(linear)
+            tri = None
+        if tri is not None:
+            simplex = tri.find_simplex(query_xy)
+            inside = simplex >= 0
+            corners = tri.simplices[simplex[inside]]  # (m, 3)
+            d = inv[corners]
+            smooth = d.max(1) <= max_ratio * d.min(1)
+            t = tri.transform[simplex[inside]]  # (m, 3, 2): barycentric transform
+            b = np.einsum("mij,mj->mi", t[:, :2], query_xy[inside] - t[:, 2])
+            w = np.concatenate([b, 1.0 - b.sum(1, keepdims=True)], axis=1)
+            lin = (w * d).sum(1)
+            vals = np.where(smooth, lin, np.nan)
+            out[np.nonzero(inside)[0]] = vals
+    missing = ~np.isfinite(out)
     if missing.any():
-        linear[missing] = NearestNDInterpolator(sample_xy, inv)(query_xy[missing])
-    return 1.0 / np.maximum(linear, 1e-6)
+        out[missing] = NearestNDInterpolator(sample_xy, inv)(query_xy[missing])
+    return 1.0 / np.maximum(out, 1e-6)
 
 
 def grid_seeds(
@@ -87,6 +111,7 @@ def grid_seeds(
     sample_depth: np.ndarray,
     wanted: np.ndarray,
     stride: int,
+    max_ratio: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gaussians on the ``stride``-pixel grid where ``wanted`` (H, W bool) holds.
 
@@ -99,7 +124,7 @@ def grid_seeds(
     empty = (torch.zeros(0, 3),) * 3
     if len(xy) == 0 or len(sample_xy) == 0:
         return empty
-    depth = interpolate_depth(sample_xy, sample_depth, xy)
+    depth = interpolate_depth(sample_xy, sample_depth, xy, max_ratio)
     return (
         torch.as_tensor(back_project(xy, depth, pose, intr), dtype=torch.float32),
         torch.as_tensor(pixel_scales(depth, intr, 0.6 * stride), dtype=torch.float32),
