@@ -190,7 +190,7 @@ class Tracker:
         t = time.perf_counter()
         self.backend.update()
         for _ in range(iterations):
-            if not self.backend.relinearize():
+            if not self.backend.relinearize(rigid=True):
                 break
             self.backend.update()
         self.stats.timings["loop_optimization"] += time.perf_counter() - t
