@@ -60,7 +60,7 @@ class GraphBackend:
     depth_relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     registry: BatchRegistry = field(default_factory=BatchRegistry)
-    estimate: gtsam.Values = field(default_factory=gtsam.Values)
+    estimate: gtsam.Values = field(default_factory=gtsam.Values)  # BatchBackend; iSAM2 per key
     history: list[UpdateStats] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -69,6 +69,7 @@ class GraphBackend:
         self._patch_host = np.zeros(0, dtype=np.int64)
         self._patch_slot = np.zeros(0, dtype=np.int64)
         self._new_poses: list[int] = []  # added since the last update
+        self._keys: set[int] = set()
 
     # variables --------------------------------------------------------------------------------
     def add_pose(self, i: int, pose: np.ndarray) -> None:
@@ -91,17 +92,22 @@ class GraphBackend:
         self._patch_slot[ids] = np.arange(len(ids))
 
     def _insert(self, key: int, value: Any) -> None:
-        if self.estimate.exists(key) or self._new_values.exists(key):
+        if key in self._keys:
             raise ValueError(f"variable {gtsam.DefaultKeyFormatter(key)} exists already")
+        self._keys.add(key)
         self._new_values.insert(key, value)
 
-    def _holder(self, key: int) -> gtsam.Values:
-        """The Values holding ``key``: not yet added to the solver, or its estimate."""
-        return self._new_values if self._new_values.exists(key) else self.estimate
+    def _current_pose(self, key: int) -> np.ndarray:
+        """The estimate of pose ``key`` (or its initial value before the solver has it)."""
+        values = self._new_values if self._new_values.exists(key) else self.estimate
+        return values.atPose3(key).matrix()
+
+    def _current_vector(self, key: int) -> np.ndarray:
+        values = self._new_values if self._new_values.exists(key) else self.estimate
+        return values.atVector(key)
 
     def pose(self, i: int) -> np.ndarray:
-        key = X(i)
-        return self._holder(key).atPose3(key).matrix()
+        return self._current_pose(X(i))
 
     def poses(self, ids: Iterable[int]) -> np.ndarray:
         stacked = [self.pose(i) for i in ids]
@@ -109,8 +115,7 @@ class GraphBackend:
 
     def host_depths(self, host: int) -> np.ndarray:
         """The inverse-depth vector of frame ``host``'s patches."""
-        key = D(host)
-        return self._holder(key).atVector(key)
+        return self._current_vector(D(host))
 
     def slots(self, patch_ids: np.ndarray) -> np.ndarray:
         """Positions of patches in their host's inverse-depth vector."""
@@ -171,7 +176,7 @@ class GraphBackend:
         return self.registry.num_factors()
 
     def num_variables(self) -> int:
-        return self.estimate.size()
+        return len(self._keys)
 
 
 class ISAM2Backend(GraphBackend):
@@ -238,8 +243,7 @@ class ISAM2Backend(GraphBackend):
 
         def current(key: int, pose: bool) -> np.ndarray:
             if key not in cache:
-                holder = self._holder(key)
-                cache[key] = holder.atPose3(key).matrix() if pose else holder.atVector(key)
+                cache[key] = self._current_pose(key) if pose else self._current_vector(key)
             return cache[key]
 
         m_host, m_target, depths = batch.linear_point
@@ -294,8 +298,18 @@ class ISAM2Backend(GraphBackend):
             raise MgslamError(f"iSAM2 update failed: {exc}") from None
         self.registry.commit(list(result.getNewFactorsIndices()))
         self._new_values = gtsam.Values()
-        self.estimate = self.isam.calculateEstimate()
         return result, new_factors.size(), len(remove)
+
+    # iSAM2 gives single estimates cheaply; the tracker reads a few dozen of them per frame
+    def _current_pose(self, key: int) -> np.ndarray:
+        if self._new_values.exists(key):
+            return self._new_values.atPose3(key).matrix()
+        return self.isam.calculateEstimatePose3(key).matrix()
+
+    def _current_vector(self, key: int) -> np.ndarray:
+        if self._new_values.exists(key):
+            return self._new_values.atVector(key)
+        return self.isam.calculateEstimateVector(key)
 
     def _ordering(self) -> gtsam.KeyGroupMap:
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
