@@ -36,8 +36,10 @@ class PatchGraph:
     host: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     centre: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     colour: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.uint8))
-    edges: dict[str, EdgeSet] = field(default_factory=dict)
+    edges: dict[str, EdgeSet] = field(default_factory=dict)  # change with put/drop_edges
     removed: set[int] = field(default_factory=set)
+    _ranges: dict[int, tuple[int, int]] = field(default_factory=dict, repr=False)
+    _touching: dict[int, set[str]] = field(default_factory=dict, repr=False)
 
     @property
     def num_patches(self) -> int:
@@ -49,19 +51,36 @@ class PatchGraph:
         self.host = np.concatenate([self.host, np.full(len(centres), frame, dtype=np.int64)])
         self.centre = np.concatenate([self.centre, np.asarray(centres, dtype=np.float64)])
         self.colour = np.concatenate([self.colour, np.asarray(colours, dtype=np.uint8)])
+        if frame not in self._ranges:  # a frame's patches are added at once
+            self._ranges[frame] = (start, self.num_patches)
         return np.arange(start, self.num_patches)
 
     def patches_of(self, frame: int) -> np.ndarray:
-        return np.nonzero(self.host == frame)[0]
+        span = self._ranges.get(frame)  # absent where ``host`` was filled in directly
+        return np.arange(*span) if span is not None else np.nonzero(self.host == frame)[0]
+
+    def put_edges(self, edge_set: EdgeSet) -> None:
+        """Add or replace the edge set under its name."""
+        self.edges[edge_set.name] = edge_set
+        for frame in (edge_set.host, edge_set.target):
+            self._touching.setdefault(frame, set()).add(edge_set.name)
+
+    def drop_edges(self, name: str) -> EdgeSet | None:
+        edge_set = self.edges.pop(name, None)
+        if edge_set is not None:
+            for frame in (edge_set.host, edge_set.target):
+                self._touching.get(frame, set()).discard(name)
+        return edge_set
 
     def edges_touching(self, frame: int) -> list[EdgeSet]:
-        return [e for e in self.edges.values() if frame in (e.host, e.target)]
+        names = self._touching.get(frame, set())
+        return [self.edges[n] for n in sorted(names) if n in self.edges]  # a stable order
 
     def remove_frame(self, frame: int) -> list[EdgeSet]:
         """Drop ``frame`` from the graph with every edge set touching it; returns those sets."""
         dropped = self.edges_touching(frame)
         for edge_set in dropped:
-            del self.edges[edge_set.name]
+            self.drop_edges(edge_set.name)
         self.frames.remove(frame)
         self.removed.add(frame)
         return dropped

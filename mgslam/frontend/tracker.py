@@ -113,6 +113,7 @@ class Tracker:
         self._last_flow: dict[int, np.ndarray] = {}  # patch id -> position in the newest frame
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
+        self._window_edges: dict[str, None] = {}  # names of the window batches, in order
         self.keyframe_listeners: list[KeyframeListener] = []
         self.initialized = False  # once tracking has started; it stays True after a loss
         self.relocalizing = False  # lost: initializing a new segment
@@ -179,7 +180,7 @@ class Tracker:
             np.asarray(flow_targets)[keep],
             np.asarray(confidences)[keep],
         )
-        self.graph.edges[name] = EdgeSet(host, target, ids, flow, flow, conf, name=name)
+        self.graph.put_edges(EdgeSet(host, target, ids, flow, flow, conf, name=name))
         edges = self._pair_edges(ids, flow, conf)
         self.backend.set_edges(BatchKind.LOOP, target, [(name, host, edges)])
         return name
@@ -279,10 +280,9 @@ class Tracker:
 
     def _close_segment(self) -> None:
         """A new segment starts: freeze the old one and hand its keyframes on."""
-        registry = self.backend.registry
-        for name in [e.name for e in self.graph.edges.values()]:
-            if name in registry and registry[name].kind == BatchKind.WINDOW:
-                self.backend.freeze(name)
+        for name in self._window_edges:
+            self.backend.freeze(name)
+        self._window_edges.clear()
         self.backend.update()
         self._confirm_keyframes(everything=True)
         self._last_flow = {}
@@ -572,12 +572,14 @@ class Tracker:
             if keep.sum() < MIN_EDGES:
                 if name in self.backend.registry:
                     self.backend.remove(name)
-                    self.graph.edges.pop(name, None)
+                    self.graph.drop_edges(name)
+                    self._window_edges.pop(name, None)
                 continue
             edges = EdgeSet(
                 host, target, host_ids[keep], guesses[keep], flow[keep], confidence[keep]
             )
-            self.graph.edges[name] = edges
+            self.graph.put_edges(edges)
+            self._window_edges[name] = None
             placed.append(
                 (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
             )
@@ -616,6 +618,7 @@ class Tracker:
         relative = invert_pose(self.backend.pose(i)) @ self.backend.pose(k)
         for edge_set in self.graph.remove_frame(k):
             self.backend.remove(edge_set.name)
+            self._window_edges.pop(edge_set.name, None)
         self.images.pop(k, None)
         self._rgb.pop(k, None)
         anchor = gtsam.PriorFactorPose3(
@@ -641,11 +644,9 @@ class Tracker:
 
     def _freeze_old_batches(self) -> None:
         window = set(self.graph.frames[-self.cfg["optimization_window"] :])
-        for edge_set in self.graph.edges.values():
-            if edge_set.target not in window:
-                registry = self.backend.registry
-                if edge_set.name in registry and registry[edge_set.name].kind == BatchKind.WINDOW:
-                    self.backend.freeze(edge_set.name)
+        for name in [n for n in self._window_edges if self.graph.edges[n].target not in window]:
+            self.backend.freeze(name)
+            del self._window_edges[name]
         keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1 :])
         for frame in [f for f in self.images if f not in keep]:
             del self.images[frame]
