@@ -73,7 +73,6 @@ KeyframeListener = Callable[["Tracker", Keyframe], None]
 class TrackerStats:
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     lost: list[int] = field(default_factory=list)
-    initialized_at: int | None = None
     segments: list[int] = field(default_factory=list)  # the first frame of each segment
 
 
@@ -368,8 +367,6 @@ class Tracker:
         self._measure_edges(i1, [(i0, ids0, guesses)])
         self._add_frame_patches(last_frame, i1)
         self.backend.update(extra_iterations=2)
-        if not self.initialized:
-            self.stats.initialized_at = i1
         self.initialized, self.relocalizing = True, False
         self.stats.segments.append(i0)
         self._segment_head = i1
