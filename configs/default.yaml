@@ -19,14 +19,14 @@ frontend:
   init_min_parallax: 8.0    # px median flow needed to initialize
   iterations: 1             # flow/optimization rounds per frame (2: +60 % time, no better)
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
-  coarse_patches: 288       # patches aligned frame to frame to locate each new frame (PnP)
+  coarse_patches: 192       # patches aligned frame to frame to locate each new frame (PnP)
   sampler: random           # random | render
   border: 8                 # px margin kept free of patch centres
 
 flow:
   kind: lk                  # lk | learned | dpvo
   weights: ""               # checkpoint for learned/dpvo
-  lk_window: 15             # Lucas-Kanade window (px) of the host-to-target refinement
+  lk_window: 13             # Lucas-Kanade window (px) of the host-to-target refinement
   lk_levels: 1              # pyramid levels of the refinement (coarse alignment uses 3)
   fb_threshold: 1.0         # px forward-backward error at which confidence halves
   photo_threshold: 20.0     # grey levels of patch error at which confidence halves

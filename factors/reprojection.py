@@ -323,9 +323,7 @@ def _quadratics_chunk(
     for e, vector in zip(edges, depths, strict=True):
         if e.slots.max() >= len(vector):
             raise ValueError(f"slot {e.slots.max()} outside a {len(vector)}-vector of depths")
-    r_ji, t_ji = relative_motion(
-        np.stack([p[0] for p in points]), np.stack([p[1] for p in points])
-    )
+    r_ji, t_ji = relative_motion(np.stack([p[0] for p in points]), np.stack([p[1] for p in points]))
     res, jp, jd, _ = _project(
         np.repeat(r_ji, counts, axis=0),
         np.repeat(t_ji, counts, axis=0),

@@ -117,3 +117,15 @@ def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
         assert np.abs(result.trajectory.positions).max() < 100.0
     else:
         assert len(summary["lost_frames"]) == 95
+
+
+def test_patch_positions_replace_and_find() -> None:
+    from mgslam.frontend.tracker import PatchPositions
+
+    positions = PatchPositions()
+    assert not positions.find(np.array([3]))[0].any()
+    positions.update(np.array([7, 2]), np.array([[7.0, 7.0], [2.0, 2.0]]))
+    positions.update(np.array([7, 9]), np.array([[70.0, 70.0], [9.0, 9.0]]))  # 7 moves
+    found, xy = positions.find(np.array([9, 1, 7, 2, 10]))
+    assert found.tolist() == [True, False, True, True, False]
+    assert xy[found].tolist() == [[9.0, 9.0], [70.0, 70.0], [2.0, 2.0]]

@@ -80,7 +80,7 @@ def _flat_override(text: str) -> tuple[str, Any]:
     """``a.b=value`` as ("a.b", parsed value)."""
     key, node = [], parse_override(text)
     while isinstance(node, dict):
-        (name, node), = node.items()
+        ((name, node),) = node.items()
         key.append(name)
     return ".".join(key), node
 

@@ -204,6 +204,7 @@ class ISAM2Backend(GraphBackend):
         self._batches_relinearized = 0  # scheduled since the last update
         self._groups = gtsam.KeyGroupMap()  # see _ordering
         self._last_group: int | None = None  # the pose in the last group
+        self._estimates: dict[int, np.ndarray] = {}  # read since the last update
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         """The batches' quadratics at the current estimate, built together, in containers."""
@@ -298,18 +299,24 @@ class ISAM2Backend(GraphBackend):
             raise MgslamError(f"iSAM2 update failed: {exc}") from None
         self.registry.commit(list(result.getNewFactorsIndices()))
         self._new_values = gtsam.Values()
+        self._estimates = {}
         return result, new_factors.size(), len(remove)
 
-    # iSAM2 gives single estimates cheaply; the tracker reads a few dozen of them per frame
+    # iSAM2 gives single estimates cheaply; the tracker reads a few dozen of them per frame,
+    # many twice, so they are kept until the next update
     def _current_pose(self, key: int) -> np.ndarray:
         if self._new_values.exists(key):
             return self._new_values.atPose3(key).matrix()
-        return self.isam.calculateEstimatePose3(key).matrix()
+        if key not in self._estimates:
+            self._estimates[key] = self.isam.calculateEstimatePose3(key).matrix()
+        return self._estimates[key].copy()
 
     def _current_vector(self, key: int) -> np.ndarray:
         if self._new_values.exists(key):
             return self._new_values.atVector(key)
-        return self.isam.calculateEstimateVector(key)
+        if key not in self._estimates:
+            self._estimates[key] = self.isam.calculateEstimateVector(key)
+        return self._estimates[key].copy()
 
     def _ordering(self) -> gtsam.KeyGroupMap:
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes

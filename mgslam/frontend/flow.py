@@ -44,7 +44,8 @@ class LKFlow:
 
     ``images`` maps frame ids to grey uint8 images. ``levels`` pyramid levels with a ``window``
     pixel window; ``fb_threshold`` px of forward-backward error and ``photo_threshold`` grey levels
-    of mean patch difference each halve the confidence. The (host, target) pairs of one
+    of mean patch difference each halve the confidence; ``backward`` False skips the
+    forward-backward check (photometric confidence only). The (host, target) pairs of one
     ``predict`` call run on as many threads as OpenCV is allowed (OpenCV releases the GIL).
     """
 
@@ -54,11 +55,13 @@ class LKFlow:
         levels: int = 3,
         fb_threshold: float = 1.0,
         photo_threshold: float = 20.0,
+        backward: bool = True,
     ):
         self.window = (window, window)
         self.levels = levels
         self.fb_threshold = fb_threshold
         self.photo_threshold = photo_threshold
+        self.backward = backward
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
         self._pool: ThreadPoolExecutor | None = None
 
@@ -93,20 +96,22 @@ class LKFlow:
             return FlowResult(np.zeros((0, 2)), np.zeros(0))
         guess = points if guess is None else np.asarray(guess, dtype=np.float64).reshape(-1, 2)
         h, w = dst.shape[:2]
-        forward, ok_f, photo = self._lk(src, dst, points, guess, self.levels)
-        back, ok_b, _ = self._lk(dst, src, forward, points, self.levels)
-        fb = np.linalg.norm(back - points, axis=1)
+        forward, ok, photo = self._lk(src, dst, points, guess, self.levels)
         photo = np.where(np.isfinite(photo), np.minimum(photo, 1e6), 1e6)
-        fb = np.where(np.isfinite(fb), np.minimum(fb, 1e6), 1e6)
+        conf = 1.0 / (1.0 + (photo / self.photo_threshold) ** 2)
+        if self.backward:
+            back, ok_b, _ = self._lk(dst, src, forward, points, self.levels)
+            fb = np.linalg.norm(back - points, axis=1)
+            fb = np.where(np.isfinite(fb), np.minimum(fb, 1e6), 1e6)
+            conf *= 1.0 / (1.0 + (fb / self.fb_threshold) ** 2)
+            ok &= ok_b
         inside = (
             (forward[:, 0] >= 0)
             & (forward[:, 0] <= w - 1)
             & (forward[:, 1] >= 0)
             & (forward[:, 1] <= h - 1)
         )
-        conf = 1.0 / (1.0 + (fb / self.fb_threshold) ** 2)
-        conf *= 1.0 / (1.0 + (photo / self.photo_threshold) ** 2)
-        conf = np.where(ok_f & ok_b & inside, conf, 0.0)
+        conf = np.where(ok & inside, conf, 0.0)
         forward = np.where(np.isfinite(forward), forward, guess)
         return FlowResult(forward, conf)
 

@@ -52,6 +52,27 @@ class FrameRecord:
     path: str | None = None
 
 
+class PatchPositions:
+    """Pixel positions of patches in one frame, looked up by patch id (sorted id arrays)."""
+
+    def __init__(self) -> None:
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.xy = np.zeros((0, 2))
+
+    def update(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Set the positions of patches ``ids`` (replacing any they had)."""
+        ids = np.concatenate([ids, self.ids])  # new first: np.unique keeps first occurrences
+        self.ids, first = np.unique(ids, return_index=True)
+        self.xy = np.concatenate([xy, self.xy])[first]
+
+    def find(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which of ``ids`` have a position, and the positions (rows of the others are junk)."""
+        if len(self.ids) == 0:
+            return np.zeros(len(ids), dtype=bool), np.zeros((len(ids), 2))
+        rows = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
+        return self.ids[rows] == ids, self.xy[rows]
+
+
 @dataclass
 class Keyframe:
     """A frame that passed the keyframe test, handed to the loop closer and the mapper.
@@ -96,7 +117,10 @@ class Tracker:
         self.calib = intrinsics.vector
         self.backend = backend
         self.flow = flow
-        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame alignment of live patches
+        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame tracks of the initialization
+        # frame-to-frame alignment that locates a new frame: PnP RANSAC rejects its outliers, so
+        # it skips the forward-backward check (half the cost)
+        self.locate = LKFlow(window=21, levels=3, backward=False)
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
@@ -109,7 +133,7 @@ class Tracker:
         self._init_buffer: list[tuple[Frame, np.ndarray]] = []
         self._init_tracks: list[np.ndarray] = []
         self._init_conf: np.ndarray | None = None
-        self._last_flow: dict[int, np.ndarray] = {}  # patch id -> position in the newest frame
+        self._last_flow = PatchPositions()  # measured positions in the newest frame
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
         self._window_edges: dict[str, None] = {}  # names of the window batches, in order
@@ -284,7 +308,7 @@ class Tracker:
         self._window_edges.clear()
         self.backend.update()
         self._confirm_keyframes(everything=True)
-        self._last_flow = {}
+        self._last_flow = PatchPositions()
         self.images.clear()
 
     def _two_view_init(self, good: np.ndarray) -> bool:
@@ -432,11 +456,10 @@ class Tracker:
         depth = self.backend.depths(live)
         # positions of the tracked patches in the previous frame: measured flow where known
         pos_prev = self._reproject(live, depth, pose_prev)[0]
-        for row, k in enumerate(live):
-            if k in self._last_flow:
-                pos_prev[row] = self._last_flow[k]
+        measured, positions = self._last_flow.find(live)
+        pos_prev[measured] = positions[measured]
         guess, front = self._reproject(live, depth, predicted)
-        coarse = self.coarse.track(self.images[prev], grey, pos_prev, guess)
+        coarse = self.locate.track(self.images[prev], grey, pos_prev, guess)
         timings["flow"] += time.perf_counter() - t0
         # PnP on the coarse tracks refines the predicted pose
         t1 = time.perf_counter()
@@ -455,14 +478,14 @@ class Tracker:
         self.graph.frames.append(n)
         self.backend.add_pose(n, pose)
         t2 = time.perf_counter()
-        self._last_flow = {}
+        self._last_flow = PatchPositions()
         # every live patch into the new frame: the coarse track where it has one, else its
         # reprojection
         ids = np.concatenate([self.graph.patches_of(h) for h in hosts]).astype(np.int64)
         guesses, valid = self._reproject(ids, self.backend.depths(ids), pose)
         tracked = coarse.confidence > 0
-        row = {int(k): r for r, k in enumerate(ids)}
-        guesses[[row[int(k)] for k in live[tracked]]] = coarse.targets[tracked]
+        order = np.argsort(ids)
+        guesses[order[np.searchsorted(ids, live[tracked], sorter=order)]] = coarse.targets[tracked]
         keep = valid & self._inside(guesses)
         owner = self.graph.host[ids]
         requests = []
@@ -516,7 +539,7 @@ class Tracker:
         own = self.graph.patches_of(prev)
         others = np.concatenate([self.graph.patches_of(h) for h in hosts if h != prev] or [[]])
         others = others.astype(np.int64)
-        tracked = np.array([k for k in others if int(k) in self._last_flow], dtype=np.int64)
+        tracked = others[self._last_flow.find(others)[0]]
         pool = tracked if len(tracked) >= budget - len(own) else others
         room = max(budget - len(own), 0)
         if len(pool) > room:
@@ -564,7 +587,7 @@ class Tracker:
             flow, confidence = result.targets[part], result.confidence[part]
             keep = confidence > MIN_CONFIDENCE
             if newest:  # positions in the newest frame start the next one
-                self._last_flow.update(zip(host_ids[keep].tolist(), flow[keep], strict=True))
+                self._last_flow.update(host_ids[keep], flow[keep])
             name = f"e{host}-{target}"
             if keep.sum() < MIN_EDGES:
                 if name in self.backend.registry:
