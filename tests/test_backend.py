@@ -72,6 +72,6 @@ def test_isam2_relinearizes_moved_batches_only() -> None:
     assert backend.relinearize([BatchKind.WINDOW]) == FRAMES * (FRAMES - 1)
     backend.update(extra_iterations=20)
     assert backend.relinearize() == 0  # converged: nothing moved since the last linearization
-    backend.freeze("e0-1")
+    backend.freeze(["e0-1"])
     assert backend.registry["e0-1"].kind is BatchKind.FROZEN
     assert backend.relinearize([BatchKind.FROZEN]) == 0

@@ -158,8 +158,10 @@ class GraphBackend:
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         return [make_pair_factor(X(b.host), X(b.target), D(b.host), b.edges) for b in batches]
 
-    def freeze(self, name: str) -> None:
-        self.registry.freeze(name)
+    def freeze(self, names: Iterable[str]) -> None:
+        """Freeze batches ``names``: they stay in the graph, no longer replaced."""
+        for name in names:
+            self.registry.freeze(name)
 
     def remove(self, name: str) -> None:
         self.registry.remove(name)
@@ -208,26 +210,34 @@ class ISAM2Backend(GraphBackend):
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         """The batches' quadratics at the current estimate, built together, in containers."""
-        points = [
-            (self.pose(b.host), self.pose(b.target), self.host_depths(b.host)) for b in batches
-        ]
+        poses, depths = self._estimates_of(batches)
+        points = [(poses[b.host], poses[b.target], depths[b.host]) for b in batches]
         quadratics = pair_quadratics([b.edges for b in batches], points)
-        factors = []
-        for batch, point, quadratic in zip(batches, points, quadratics, strict=True):
-            keys = (X(batch.host), X(batch.target), D(batch.host))
+        values = gtsam.Values()  # one linearization point (each container copies its keys)
+        for i, pose in poses.items():
+            values.insert(X(i), gtsam.Pose3(pose))
+        for host, vector in depths.items():
+            values.insert(D(host), vector)
+        for batch, point in zip(batches, points, strict=True):
             batch.linear_point = point
-            values = gtsam.Values()
-            values.insert(keys[0], gtsam.Pose3(point[0]))
-            values.insert(keys[1], gtsam.Pose3(point[1]))
-            values.insert(keys[2], point[2])
-            factors.append(gtsam.LinearContainerFactor(quadratic.factor(keys), values))
-        return factors
+        return [
+            gtsam.LinearContainerFactor(
+                quadratic.factor((X(batch.host), X(batch.target), D(batch.host))), values
+            )
+            for batch, quadratic in zip(batches, quadratics, strict=True)
+        ]
 
-    def _moved(
-        self, batch: EdgeBatch, cache: dict[int, np.ndarray] | None = None, rigid: bool = False
-    ) -> bool:
-        """Whether the batch's poses or depths moved past the thresholds since linearization;
-        with ``rigid``, only its relative pose (host in target) counts, not both poses moving
+    def _estimates_of(
+        self, batches: list[EdgeBatch]
+    ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        """Current poses of the batches' frames and depth vectors of their hosts, by frame."""
+        frames = dict.fromkeys(i for b in batches for i in (b.host, b.target))
+        hosts = dict.fromkeys(b.host for b in batches)
+        return {i: self.pose(i) for i in frames}, {h: self.host_depths(h) for h in hosts}
+
+    def _moved(self, batches: list[EdgeBatch], rigid: bool = False) -> np.ndarray:
+        """Which batches' poses or depths moved past the thresholds since linearization; with
+        ``rigid``, only their relative pose (host in target) counts, not both poses moving
         together.
 
         Moving host and target together needs no relinearization: the edges' errors depend on
@@ -236,59 +246,66 @@ class ISAM2Backend(GraphBackend):
         motion's local coordinates (exactly, with gtsam's Expmap chart). A loop correction
         moves long stretches of the trajectory nearly rigidly. Within the window, where poses
         move little, the stricter test on each pose keeps linearizations fresher (measured:
-        1.7 cm against 2.5 cm median ATE over four seeds of the built-in loop).
-
-        ``cache`` holds current pose matrices (keyed by X) and depth vectors (keyed by D)."""
-        assert batch.linear_point is not None
-        cache = {} if cache is None else cache
-
-        def current(key: int, pose: bool) -> np.ndarray:
-            if key not in cache:
-                cache[key] = self._current_pose(key) if pose else self._current_vector(key)
-            return cache[key]
-
-        m_host, m_target, depths = batch.linear_point
-        change = np.abs(current(D(batch.host), False) - depths)
-        if change.max() > self.depth_relinearize_threshold:
-            return True
-        host, target = current(X(batch.host), True), current(X(batch.target), True)
+        1.7 cm against 2.5 cm median ATE over four seeds of the built-in loop)."""
+        if not batches:
+            return np.zeros(0, dtype=bool)
+        points = [b.linear_point for b in batches]
+        assert all(p is not None for p in points)
+        poses, depths = self._estimates_of(batches)
+        depth_moved = np.array(
+            [
+                np.abs(depths[b.host] - p[2]).max() > self.depth_relinearize_threshold
+                for b, p in zip(batches, points, strict=True)
+            ]
+        )
+        host = np.stack([poses[b.host] for b in batches])
+        target = np.stack([poses[b.target] for b in batches])
+        m_host, m_target = np.stack([p[0] for p in points]), np.stack([p[1] for p in points])
         if rigid:
-            return self._apart(np.linalg.solve(m_target, m_host), np.linalg.solve(target, host))
-        return self._apart(m_host, host) or self._apart(m_target, target)
+            moved = self._apart(_relative(m_target, m_host), _relative(target, host))
+        else:
+            moved = self._apart(m_host, host) | self._apart(m_target, target)
+        return depth_moved | moved
 
-    def _apart(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """Whether two poses differ past the relinearization threshold."""
+    def _apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Which poses of two stacks (n, 4, 4) differ past the relinearization threshold."""
         limit = self.relinearize_threshold
         # |R_a - R_b|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
-        return bool(
-            np.linalg.norm(a[:3, :3] - b[:3, :3]) > np.sqrt(2) * limit
-            or np.linalg.norm(a[:3, 3] - b[:3, 3]) > limit
+        rotation = np.linalg.norm(a[:, :3, :3] - b[:, :3, :3], axis=(1, 2))
+        return (rotation > np.sqrt(2) * limit) | (
+            np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1) > limit
         )
 
     def relinearize(self, kinds: Iterable[BatchKind] | None = None, rigid: bool = False) -> int:
         """Schedule the relinearization of moved edge batches of ``kinds`` (default: all);
         ``rigid`` leaves out batches whose host and target moved together (see ``_moved``)."""
         wanted = None if kinds is None else {BatchKind(k) for k in kinds}
-        cache: dict[int, np.ndarray] = {}
-        moved = [
+        names = [
             name
-            for name, batch in self.edge_batches.items()
+            for name in self.edge_batches
             if (wanted is None or self.registry[name].kind in wanted)
             and not self.registry.is_pending(name)
-            and self._moved(batch, cache, rigid)
         ]
+        count = self._relinearize_moved(names, rigid)
+        self._batches_relinearized += count
+        return count
+
+    def _relinearize_moved(self, names: list[str], rigid: bool = False) -> int:
+        """Schedule the relinearization of those solved batches ``names`` that moved."""
+        flags = self._moved([self.edge_batches[name] for name in names], rigid)
+        moved = [name for name, flag in zip(names, flags, strict=True) if flag]
         factors = self._edge_factors([self.edge_batches[name] for name in moved])
         for name, factor in zip(moved, factors, strict=True):
             self.registry.relinearize(name, [factor])
-        self._batches_relinearized += len(moved)
         return len(moved)
 
-    def freeze(self, name: str) -> None:
-        """Freeze a batch at a fresh linearization (frozen batches are rarely revisited)."""
-        batch = self.edge_batches.get(name)
-        if batch is not None and not self.registry.is_pending(name) and self._moved(batch):
-            self.registry.relinearize(name, self._edge_factors([batch]))
-        super().freeze(name)
+    def freeze(self, names: Iterable[str]) -> None:
+        """Freeze batches at a fresh linearization (frozen batches are rarely revisited)."""
+        names = list(names)
+        self._relinearize_moved(
+            [n for n in names if n in self.edge_batches and not self.registry.is_pending(n)]
+        )
+        super().freeze(names)
 
     def _isam_update(self) -> tuple[gtsam.ISAM2Result, int, int]:
         """One ISAM2 update with the pending changes; also the factors added and removed."""
@@ -388,6 +405,16 @@ class BatchBackend(GraphBackend):
         stats = UpdateStats(time.perf_counter() - start, added, len(remove))
         self.history.append(stats)
         return stats
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``inv(a) @ b`` for stacks (n, 4, 4) of rigid transforms."""
+    out = np.zeros_like(a)
+    r_t = np.swapaxes(a[:, :3, :3], 1, 2)
+    out[:, :3, :3] = np.einsum("nij,njk->nik", r_t, b[:, :3, :3])
+    out[:, :3, 3] = np.einsum("nij,nj->ni", r_t, b[:, :3, 3] - a[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
 
 
 def make_backend(kind: str, config: Mapping) -> GraphBackend:

@@ -303,8 +303,7 @@ class Tracker:
 
     def _close_segment(self) -> None:
         """A new segment starts: freeze the old one and hand its keyframes on."""
-        for name in self._window_edges:
-            self.backend.freeze(name)
+        self.backend.freeze(self._window_edges)
         self._window_edges.clear()
         self.backend.update()
         self._confirm_keyframes(everything=True)
@@ -664,8 +663,9 @@ class Tracker:
 
     def _freeze_old_batches(self) -> None:
         window = set(self.graph.frames[-self.cfg["optimization_window"] :])
-        for name in [n for n in self._window_edges if self.graph.edges[n].target not in window]:
-            self.backend.freeze(name)
+        leaving = [n for n in self._window_edges if self.graph.edges[n].target not in window]
+        self.backend.freeze(leaving)
+        for name in leaving:
             del self._window_edges[name]
         keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1 :])
         for frame in [f for f in self.images if f not in keep]:
