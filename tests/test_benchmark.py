@@ -44,8 +44,8 @@ def test_table_has_one_row_per_sequence_and_system() -> None:
         _record("room", "ours", 0, ate=0.02, time_s=10.0, fps=5.0, stages_ms={"flow": 30.0}),
         _record("room", "ours", 1, ate=0.04, time_s=12.0, fps=4.0, stages_ms={"flow": 50.0}),
         _record("room", "ours", 2, ate=None, error="boom"),
-        _record("room", "ours-noloop", 0, ate=0.05, time_s=9.0),
-        _record("room", "orb-vo", 0, ate=0.06, time_s=2.0, registered=58, frames=60),
+        _record("room", "ours-noloop", 0, ate=0.05, time_s=9.0, fps=6.0, backend_ms=12.0),
+        _record("room", "orb-vo", 0, ate=0.06, time_s=2.0, registered=58, frames=60, fps=30.0),
         _record("room", "colmap", 0, ate=0.01, time_s=22.0),
         _record("hall", "orb-vo", 0, ate=None, time_s=1.0),
     ]
@@ -66,7 +66,10 @@ def test_table_has_one_row_per_sequence_and_system() -> None:
     cells = [c.strip() for c in table[2].strip("|").split("|")]
     assert cells[:4] == ["room", "ours (1 failed)", "0.0300", "0.0500"]
     assert cells[4] == "-"  # no PSNR: mapping figures absent
-    assert cells[8] == "flow 40"
+    assert cells[6:9] == ["4.50", "6.00", "-"]  # FPS with and without loop closure
+    assert cells[10] == "flow 40"
+    orb_cells = [c.strip() for c in table[3].strip("|").split("|")]
+    assert orb_cells[2:4] == ["-", "0.0600"] and orb_cells[6:8] == ["-", "30.00"]
     hall_cells = [c.strip() for c in table[5].strip("|").split("|")]
     assert hall_cells[3] == "-" and hall_cells[-1] == "-"
 

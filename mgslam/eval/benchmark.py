@@ -459,8 +459,8 @@ def _median(values: Iterable[Any]) -> float | None:
 def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (sequence, system): medians over the trials, our ATE/time over theirs.
 
-    ``ours`` gives the loop-closure ATE, PSNR, speed and memory; ``ours-noloop`` its ATE
-    without loop closure (shown on the ``ours`` row). Missing figures are None.
+    ``ours`` gives the loop-closure ATE, PSNR, speed and memory; ``ours-noloop`` its ATE and
+    speed without loop closure (shown on the ``ours`` row). Missing figures are None.
     """
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in records:
@@ -483,6 +483,7 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "ate": _median(t.get("ate") for t in good),
                 "psnr": _median(t.get("psnr") for t in good),
                 "fps": _median(t.get("fps") for t in good),
+                "update_ms": _median(t.get("backend_ms") for t in good),
                 "time_s": _median(t.get("time_s") for t in good),
                 "registered": _median(t.get("registered") for t in good),
                 "frames": _median(t.get("frames") for t in good),
@@ -497,6 +498,7 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         ours = med.get("ours")
         if ours is not None and "ours-noloop" in med:
             ours["ate_noloop"] = med["ours-noloop"]["ate"]
+            ours["fps_noloop"] = med["ours-noloop"]["fps"]
         for system in SYSTEMS:
             if system not in med or (system == "ours-noloop" and ours is not None):
                 continue
@@ -523,7 +525,9 @@ COLUMNS = (
     "ATE no loop [m]",
     "PSNR [dB]",
     "posed",
-    "FPS",
+    "FPS loop",
+    "FPS no loop",
+    "iSAM2 update [ms]",
     "time [s]",
     "ms/frame by stage",
     "peak mem [MiB]",
@@ -536,7 +540,6 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
     """The summary rows as one markdown table ('-' where a figure is missing)."""
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for row in rows:
-        ours = row["system"] in ("ours", "ours-noloop")
         stages = row.get("stages_ms") or {}
         stage_text = ", ".join(
             f"{k} {v:.0f}"
@@ -547,12 +550,12 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
         given = row.get("images") or row.get("frames")  # COLMAP sees only the keyframes
         if row.get("registered") is not None and given:
             posed = f"{row['registered']:.0f}/{given:.0f}"
-        ate_loop = row["ate"] if row["system"] == "ours" else None
-        ate_noloop = row.get("ate_noloop") if row["system"] == "ours" else None
-        if not ours:  # peers have no loop closure
-            ate_noloop = row["ate"]
-        if row["system"] == "ours-noloop":
-            ate_noloop = row["ate"]
+        if row["system"] == "ours":
+            ate_loop, ate_noloop = row["ate"], row.get("ate_noloop")
+            fps_loop, fps_noloop = row.get("fps"), row.get("fps_noloop")
+        else:  # ours without loop closure (when ours is absent) and the peers
+            ate_loop, ate_noloop = None, row["ate"]
+            fps_loop, fps_noloop = None, row.get("fps")
         name = row["system"] + (f" ({row['failed']} failed)" if row.get("failed") else "")
         cells = [
             row["sequence"],
@@ -561,7 +564,9 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
             _fmt(ate_noloop, 4),
             _fmt(row.get("psnr"), 2),
             posed,
-            _fmt(row.get("fps"), 2),
+            _fmt(fps_loop, 2),
+            _fmt(fps_noloop, 2),
+            _fmt(row.get("update_ms"), 1),
             _fmt(row.get("time_s"), 1),
             stage_text or "-",
             _fmt(row.get("peak_memory_mb"), 0),

@@ -117,7 +117,7 @@ class Tracker:
         self.calib = intrinsics.vector
         self.backend = backend
         self.flow = flow
-        self.coarse = LKFlow(window=21, levels=3)  # frame-to-frame tracks of the initialization
+        self.init_flow = LKFlow(window=21, levels=3)  # frame-to-frame tracks of the initialization
         # frame-to-frame alignment that locates a new frame: PnP RANSAC rejects its outliers, so
         # it skips the forward-backward check (half the cost)
         self.locate = LKFlow(window=21, levels=3, backward=False)
@@ -269,7 +269,8 @@ class Tracker:
             self._init_conf = np.ones(len(points))
             return
         prev_grey = self._init_buffer[-1][1]
-        tracked = self.coarse.track(prev_grey, grey, self._init_tracks[-1], self._init_tracks[-1])
+        last = self._init_tracks[-1]
+        tracked = self.init_flow.track(prev_grey, grey, last, last)
         self._init_buffer.append((frame, grey))
         self._init_tracks.append(tracked.targets)
         self._init_conf = np.minimum(self._init_conf, tracked.confidence)
