@@ -36,7 +36,7 @@ backend:
   huber: 1.5                # px; 0 disables the robust loss
   relinearize_threshold: 0.05         # pose change (rad, map units) that relinearizes a batch
   depth_relinearize_threshold: 0.05   # the same for inverse depths
-  relinearize_skip: 50      # updates between iSAM2 relinearization checks (10: +30 % backend time)
+  relinearize_skip: 10
   pose_prior_sigma: 1.0e-4
   scale_prior_sigma: 1.0e-3
   depth_prior_sigma: 2.0    # weak prior on each inverse depth (keeps unobserved patches bounded)
