@@ -16,7 +16,7 @@ import gtsam
 import numpy as np
 
 from factors.batches import BatchKind, BatchRegistry
-from factors.reprojection import PairEdges, make_pair_factor, pair_quadratics
+from factors.reprojection import PairEdges, make_pair_factor, pair_quadratics, relative_motion
 from mgslam.errors import MgslamError
 
 
@@ -262,19 +262,21 @@ class ISAM2Backend(GraphBackend):
         target = np.stack([poses[b.target] for b in batches])
         m_host, m_target = np.stack([p[0] for p in points]), np.stack([p[1] for p in points])
         if rigid:
-            moved = self._apart(_relative(m_target, m_host), _relative(target, host))
+            moved = self._apart(*relative_motion(m_host, m_target), *relative_motion(host, target))
         else:
-            moved = self._apart(m_host, host) | self._apart(m_target, target)
+            moved = self._apart(*_split(m_host), *_split(host))
+            moved |= self._apart(*_split(m_target), *_split(target))
         return depth_moved | moved
 
-    def _apart(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Which poses of two stacks (n, 4, 4) differ past the relinearization threshold."""
+    def _apart(
+        self, r_a: np.ndarray, t_a: np.ndarray, r_b: np.ndarray, t_b: np.ndarray
+    ) -> np.ndarray:
+        """Which of two stacks of rigid motions (rotations (n, 3, 3), translations (n, 3))
+        differ past the relinearization threshold."""
         limit = self.relinearize_threshold
         # |R_a - R_b|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
-        rotation = np.linalg.norm(a[:, :3, :3] - b[:, :3, :3], axis=(1, 2))
-        return (rotation > np.sqrt(2) * limit) | (
-            np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1) > limit
-        )
+        rotation = np.linalg.norm(r_a - r_b, axis=(1, 2))
+        return (rotation > np.sqrt(2) * limit) | (np.linalg.norm(t_a - t_b, axis=1) > limit)
 
     def relinearize(self, kinds: Iterable[BatchKind] | None = None, rigid: bool = False) -> int:
         """Schedule the relinearization of moved edge batches of ``kinds`` (default: all);
@@ -407,14 +409,9 @@ class BatchBackend(GraphBackend):
         return stats
 
 
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``inv(a) @ b`` for stacks (n, 4, 4) of rigid transforms."""
-    out = np.zeros_like(a)
-    r_t = np.swapaxes(a[:, :3, :3], 1, 2)
-    out[:, :3, :3] = np.einsum("nij,njk->nik", r_t, b[:, :3, :3])
-    out[:, :3, 3] = np.einsum("nij,nj->ni", r_t, b[:, :3, 3] - a[:, :3, 3])
-    out[:, 3, 3] = 1.0
-    return out
+def _split(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations and translations of a stack (n, 4, 4) of poses."""
+    return poses[:, :3, :3], poses[:, :3, 3]
 
 
 def make_backend(kind: str, config: Mapping) -> GraphBackend:
