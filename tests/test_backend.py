@@ -23,7 +23,7 @@ def scene(rng: np.random.Generator):
     return poses, pixels, depths
 
 
-def build(kind: str, seed: int = 0):
+def build(kind: str, seed: int = 0, noise: float = 0.02):
     rng = np.random.default_rng(seed)
     poses, pixels, depths = scene(rng)
     backend = make_backend(
@@ -31,7 +31,7 @@ def build(kind: str, seed: int = 0):
         {"relinearize_threshold": 1e-6, "relinearize_skip": 1, "depth_relinearize_threshold": 1e-6},
     )
     for i in range(FRAMES):
-        noisy = poses[i] if i == 0 else poses[i].retract(rng.normal(size=6) * 0.02)
+        noisy = poses[i] if i == 0 else poses[i].retract(rng.normal(size=6) * noise)
         backend.add_pose(i, noisy.matrix())
         ids = np.arange(i * PATCHES, (i + 1) * PATCHES)
         backend.add_depths(i, ids, depths[i] * (1.0 + 0.1 * rng.normal(size=PATCHES)))
@@ -75,3 +75,20 @@ def test_isam2_relinearizes_moved_batches_only() -> None:
     backend.freeze(["e0-1"])
     assert backend.registry["e0-1"].kind is BatchKind.FROZEN
     assert backend.relinearize([BatchKind.FROZEN]) == 0
+
+
+def test_isam2_holds_the_linearization_point_of_container_only_variables() -> None:
+    backend, _, _ = build("isam2", noise=0.2)
+    initial = [backend.pose(i) for i in range(FRAMES)]
+    backend.update(extra_iterations=20)  # relinearize_skip 1: ISAM2 checks every update
+    point = backend.isam.getLinearizationPoint()
+    moved = [i for i in range(1, FRAMES) if not np.allclose(backend.pose(i), initial[i], atol=0.1)]
+    assert moved  # far past ISAM2's threshold, yet held: only containers use these poses
+    for i in moved:
+        np.testing.assert_allclose(point.atPose3(X(i)).matrix(), initial[i], atol=1e-12)
+    # a global relinearization (after a loop closure) lets ISAM2 relinearize them too
+    backend.relinearize()
+    backend.update()
+    point = backend.isam.getLinearizationPoint()
+    for i in moved:
+        np.testing.assert_allclose(point.atPose3(X(i)).matrix(), backend.pose(i), atol=0.1)

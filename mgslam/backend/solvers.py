@@ -144,6 +144,10 @@ class GraphBackend:
             self.registry.replace(name, factors, meta=dict(meta or {}))
         else:
             self.registry.add(name, kind, factors, meta=dict(meta or {}))
+        self._factors_added(factors)
+
+    def _factors_added(self, factors: list[gtsam.NonlinearFactor]) -> None:
+        """Hook for solvers that track which variables nonlinear factors use."""
 
     def set_edges(
         self, kind: BatchKind, target: int, batches: Iterable[tuple[str, int, PairEdges]]
@@ -198,15 +202,46 @@ class ISAM2Backend(GraphBackend):
         super().__post_init__()
         params = gtsam.ISAM2Params()
         # The reprojection factors are linear containers: ISAM2's own relinearization would only
-        # re-shift them. It still relinearizes the nonlinear priors past these thresholds.
+        # re-shift them, so it relinearizes only the poses of nonlinear factors (the gauge and
+        # the anchors) past this threshold and holds every other variable (see ``_held``).
         params.setRelinearizeThreshold(0.1)
         params.relinearizeSkip = self.relinearize_skip
         params.enableRelinearization = True
         self.isam = gtsam.ISAM2(params)
+        self._nonlinear_poses: set[int] = set()  # pose keys of factors other than containers
+        self._held = gtsam.KeyList()  # every other variable: ISAM2 keeps its linearization point
+        self._held_depths = gtsam.KeyList()  # the depth vectors among them
+        self._held_keys: set[int] = set()
+        self._release_poses = False  # the next update relinearizes every moved pose
         self._batches_relinearized = 0  # scheduled since the last update
         self._groups = gtsam.KeyGroupMap()  # see _ordering
         self._last_group: int | None = None  # the pose in the last group
         self._estimates: dict[int, np.ndarray] = {}  # read since the last update
+
+    def _factors_added(self, factors: list[gtsam.NonlinearFactor]) -> None:
+        """Poses of nonlinear factors are relinearized by ISAM2: no longer held."""
+        for factor in factors:
+            if not isinstance(factor, gtsam.LinearContainerFactor):
+                for key in factor.keys():
+                    if gtsam.Symbol(key).chr() == ord("x"):
+                        self._nonlinear_poses.add(key)
+                        if key in self._held_keys:
+                            self._held_keys.discard(key)
+                            self._held.remove(key)
+
+    def _hold_new_variables(self) -> None:
+        """Hold the linearization point of the new variables that no nonlinear factor uses.
+
+        Their containers are relinearized by ``_moved``; ISAM2 relinearizing the variable would
+        only move the point the containers are shifted to. A pose far from the window drifts
+        with the trajectory's scale, and relinearizing such poses re-eliminated most of the
+        tree (measured on the three-lap loop: 97 against 13 ms per update)."""
+        for key in self._new_values.keys():
+            if key not in self._nonlinear_poses and key not in self._held_keys:
+                self._held_keys.add(key)
+                self._held.push_back(key)
+                if gtsam.Symbol(key).chr() == ord("d"):
+                    self._held_depths.push_back(key)
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         """The batches' quadratics at the current estimate, built together, in containers."""
@@ -279,8 +314,9 @@ class ISAM2Backend(GraphBackend):
         return (rotation > np.sqrt(2) * limit) | (np.linalg.norm(t_a - t_b, axis=1) > limit)
 
     def relinearize(self, kinds: Iterable[BatchKind] | None = None, rigid: bool = False) -> int:
-        """Schedule the relinearization of moved edge batches of ``kinds`` (default: all);
-        ``rigid`` leaves out batches whose host and target moved together (see ``_moved``)."""
+        """Schedule the relinearization of moved edge batches of ``kinds`` (default: all, and
+        then ISAM2 relinearizes every moved pose at the next update too); ``rigid`` leaves out
+        batches whose host and target moved together (see ``_moved``)."""
         wanted = None if kinds is None else {BatchKind(k) for k in kinds}
         names = [
             name
@@ -290,6 +326,7 @@ class ISAM2Backend(GraphBackend):
         ]
         count = self._relinearize_moved(names, rigid)
         self._batches_relinearized += count
+        self._release_poses |= kinds is None
         return count
 
     def _relinearize_moved(self, names: list[str], rigid: bool = False) -> int:
@@ -312,8 +349,15 @@ class ISAM2Backend(GraphBackend):
     def _isam_update(self) -> tuple[gtsam.ISAM2Result, int, int]:
         """One ISAM2 update with the pending changes; also the factors added and removed."""
         new_factors, remove = self.registry.pending()
+        self._hold_new_variables()
+        # after a loop correction the poses have moved far from their linearization points,
+        # where the containers' shift (identity chart) would no longer be accurate
+        release, self._release_poses = self._release_poses, False
+        held = self._held_depths if release else self._held
         try:
-            result = self.isam.update(new_factors, self._new_values, remove, self._ordering())
+            result = self.isam.update(
+                new_factors, self._new_values, remove, self._ordering(), held, None, release
+            )
         except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
             raise MgslamError(f"iSAM2 update failed: {exc}") from None
         self.registry.commit(list(result.getNewFactorsIndices()))
