@@ -23,13 +23,16 @@ def scene(rng: np.random.Generator):
     return poses, pixels, depths
 
 
-def build(kind: str, seed: int = 0, noise: float = 0.02):
+def build(kind: str, seed: int = 0, noise: float = 0.02, **thresholds: float):
     rng = np.random.default_rng(seed)
     poses, pixels, depths = scene(rng)
-    backend = make_backend(
-        kind,
-        {"relinearize_threshold": 1e-6, "relinearize_skip": 1, "depth_relinearize_threshold": 1e-6},
-    )
+    config = {
+        "relinearize_threshold": 1e-6,
+        "relinearize_skip": 1,
+        "depth_relinearize_threshold": 1e-6,
+        "loop_relinearize_threshold": 1e-6,
+    }
+    backend = make_backend(kind, config | thresholds)
     for i in range(FRAMES):
         noisy = poses[i] if i == 0 else poses[i].retract(rng.normal(size=6) * noise)
         backend.add_pose(i, noisy.matrix())
@@ -75,6 +78,18 @@ def test_isam2_relinearizes_moved_batches_only() -> None:
     backend.freeze(["e0-1"])
     assert backend.registry["e0-1"].kind is BatchKind.FROZEN
     assert backend.relinearize([BatchKind.FROZEN]) == 0
+
+
+@pytest.mark.parametrize("threshold", [1e-6, 10.0])
+def test_loop_relinearization_tests_relative_poses_against_its_own_threshold(
+    threshold: float,
+) -> None:
+    backend, _, _ = build(
+        "isam2", depth_relinearize_threshold=10.0, loop_relinearize_threshold=threshold
+    )
+    backend.update(extra_iterations=0)  # moves every pose and relative pose
+    expected = FRAMES * (FRAMES - 1) if threshold < 1.0 else 0
+    assert backend.relinearize(rigid=True) == expected
 
 
 def test_isam2_holds_the_linearization_point_of_container_only_variables() -> None:

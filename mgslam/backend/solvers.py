@@ -58,6 +58,7 @@ class GraphBackend:
 
     relinearize_threshold: float = 0.01
     depth_relinearize_threshold: float = 0.01
+    loop_relinearize_threshold: float = 0.01  # relative-pose change, after a loop closure
     relinearize_skip: int = 1
     registry: BatchRegistry = field(default_factory=BatchRegistry)
     estimate: gtsam.Values = field(default_factory=gtsam.Values)  # BatchBackend; iSAM2 per key
@@ -273,13 +274,15 @@ class ISAM2Backend(GraphBackend):
     def _moved(self, batches: list[EdgeBatch], rigid: bool = False) -> np.ndarray:
         """Which batches' poses or depths moved past the thresholds since linearization; with
         ``rigid``, only their relative pose (host in target) counts, not both poses moving
-        together.
+        together, against ``loop_relinearize_threshold``.
 
         Moving host and target together needs no relinearization: the edges' errors depend on
         the relative pose only, so their right-perturbation Jacobians are unchanged, and the
         linear container's error is unchanged too, because the Jacobians annihilate that
         motion's local coordinates (exactly, with gtsam's Expmap chart). A loop correction
-        moves long stretches of the trajectory nearly rigidly. Within the window, where poses
+        moves long stretches of the trajectory nearly rigidly, and its looser threshold bounds
+        the work of a global optimization (measured on the three-lap loop: 0.2 against 0.05
+        map units, median 0.15 against 0.45 s, the same ATE). Within the window, where poses
         move little, the stricter test on each pose keeps linearizations fresher (measured:
         1.7 cm against 2.5 cm median ATE over four seeds of the built-in loop)."""
         if not batches:
@@ -297,18 +300,23 @@ class ISAM2Backend(GraphBackend):
         target = np.stack([poses[b.target] for b in batches])
         m_host, m_target = np.stack([p[0] for p in points]), np.stack([p[1] for p in points])
         if rigid:
-            moved = self._apart(*relative_motion(m_host, m_target), *relative_motion(host, target))
+            moved = self._apart(
+                *relative_motion(m_host, m_target),
+                *relative_motion(host, target),
+                self.loop_relinearize_threshold,
+            )
         else:
-            moved = self._apart(*_split(m_host), *_split(host))
-            moved |= self._apart(*_split(m_target), *_split(target))
+            limit = self.relinearize_threshold
+            moved = self._apart(*_split(m_host), *_split(host), limit)
+            moved |= self._apart(*_split(m_target), *_split(target), limit)
         return depth_moved | moved
 
+    @staticmethod
     def _apart(
-        self, r_a: np.ndarray, t_a: np.ndarray, r_b: np.ndarray, t_b: np.ndarray
+        r_a: np.ndarray, t_a: np.ndarray, r_b: np.ndarray, t_b: np.ndarray, limit: float
     ) -> np.ndarray:
         """Which of two stacks of rigid motions (rotations (n, 3, 3), translations (n, 3))
-        differ past the relinearization threshold."""
-        limit = self.relinearize_threshold
+        differ past ``limit`` (rad, map units)."""
         # |R_a - R_b|_F = 2 sqrt(2) sin(angle / 2) ~ sqrt(2) angle
         rotation = np.linalg.norm(r_a - r_b, axis=(1, 2))
         return (rotation > np.sqrt(2) * limit) | (np.linalg.norm(t_a - t_b, axis=1) > limit)
@@ -464,6 +472,7 @@ def make_backend(kind: str, config: Mapping) -> GraphBackend:
         relinearize_threshold=config["relinearize_threshold"],
         relinearize_skip=config["relinearize_skip"],
         depth_relinearize_threshold=config["depth_relinearize_threshold"],
+        loop_relinearize_threshold=config["loop_relinearize_threshold"],
     )
     if kind == "isam2":
         return ISAM2Backend(**options)
