@@ -92,6 +92,17 @@ def test_loop_relinearization_tests_relative_poses_against_its_own_threshold(
     assert backend.relinearize(rigid=True) == expected
 
 
+def test_isam2_eliminates_the_newest_poses_last() -> None:
+    backend, poses, _ = build("isam2")
+    backend.RECENT_POSES = 2
+    backend.update()
+    groups = backend._ordering()  # as the update passed it to ISAM2
+    assert [groups.at(X(i)) for i in range(FRAMES)] == [1, 1, 2, 2]
+    backend.add_pose(FRAMES, poses[-1].matrix())
+    backend._ordering()
+    assert [groups.at(X(i)) for i in range(FRAMES + 1)] == [1, 1, 1, 2, 2]
+
+
 def test_isam2_holds_the_linearization_point_of_container_only_variables() -> None:
     backend, _, _ = build("isam2", noise=0.2)
     initial = [backend.pose(i) for i in range(FRAMES)]

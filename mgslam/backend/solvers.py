@@ -199,6 +199,8 @@ class ISAM2Backend(GraphBackend):
     callbacks.
     """
 
+    RECENT_POSES = 4  # eliminated last (see _ordering)
+
     def __post_init__(self) -> None:
         super().__post_init__()
         params = gtsam.ISAM2Params()
@@ -216,7 +218,7 @@ class ISAM2Backend(GraphBackend):
         self._release_poses = False  # the next update relinearizes every moved pose
         self._batches_relinearized = 0  # scheduled since the last update
         self._groups = gtsam.KeyGroupMap()  # see _ordering
-        self._last_group: int | None = None  # the pose in the last group
+        self._recent: list[int] = []  # the poses in the last group
         self._estimates: dict[int, np.ndarray] = {}  # read since the last update
 
     def _factors_added(self, factors: list[gtsam.NonlinearFactor]) -> None:
@@ -391,19 +393,23 @@ class ISAM2Backend(GraphBackend):
 
     def _ordering(self) -> gtsam.KeyGroupMap:
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
-        a dense factor on its host and targets, the Schur complement), then poses, the newest
-        last. Left to itself, COLAMD counts a 96-vector as one variable and may put depth
-        vectors into large separators. The map grows by one pose per new pose."""
+        a dense factor on its host and targets, the Schur complement), then the older poses, the
+        ``RECENT_POSES`` newest last. Left to itself, COLAMD counts a 96-vector as one variable
+        and may put depth vectors into large separators; keeping the newest poses at the root
+        keeps the path each frame's update re-eliminates short (measured on the three-lap loop,
+        tracking only: 68 against 137 variables, a median update of 14 against 22 ms). CCOLAMD
+        needs group numbers below the number of variables it orders (as few as 3), hence three
+        groups, not one per pose."""
         if self._new_poses:
-            if self._last_group is not None:
-                self._groups.erase(X(self._last_group))
-                self._groups.insert2(X(self._last_group), 1)
-            *older, newest = self._new_poses
-            for i in older:
-                self._groups.insert2(X(i), 1)
-            self._groups.insert2(X(newest), 2)
-            self._last_group = newest
+            self._recent.extend(self._new_poses)
             self._new_poses = []
+            for i in self._recent[: -self.RECENT_POSES]:
+                self._groups.erase(X(i))
+                self._groups.insert2(X(i), 1)
+            del self._recent[: -self.RECENT_POSES]
+            for i in self._recent:
+                self._groups.erase(X(i))
+                self._groups.insert2(X(i), 2)
         return self._groups
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:
