@@ -36,7 +36,7 @@ backend:
   huber: 1.5                # px; 0 disables the robust loss
   relinearize_threshold: 0.05         # pose change (rad, map units) that relinearizes a batch
   depth_relinearize_threshold: 0.05   # the same for inverse depths
-  loop_relinearize_threshold: 0.2     # relative-pose change that does after a loop closure
+  loop_relinearize_threshold: 0.2     # relative-pose change that does so after a loop closure
   relinearize_skip: 10
   pose_prior_sigma: 1.0e-4
   scale_prior_sigma: 1.0e-3
