@@ -71,7 +71,7 @@ import gtsam
 import numpy as np
 
 from factors.batches import BatchKind
-from mgslam.backend.solvers import D, ISAM2Backend, X
+from mgslam.backend.solvers import D, ISAM2Backend, X, key_symbol
 from mgslam.errors import MgslamError
 
 if TYPE_CHECKING:
@@ -83,7 +83,7 @@ KIND_CODES = {BatchKind.WINDOW: 0, BatchKind.FROZEN: 1, BatchKind.LOOP: 2, Batch
 KIND_NAMES = {code: str(kind) for kind, code in KIND_CODES.items()}
 EDGE_KINDS = {k: v for k, v in KIND_CODES.items() if k is not BatchKind.PRIOR}
 
-_POSE, _DEPTH = ord("x"), ord("d")
+_POSE, _DEPTH = "x", "d"
 
 # the arrays load_snapshot requires, with their number of dimensions
 REQUIRED = {
@@ -135,11 +135,6 @@ REQUIRED = {
 }
 
 
-def _symbol(key: int) -> tuple[int, int]:
-    symbol = gtsam.Symbol(key)
-    return symbol.chr(), symbol.index()
-
-
 def _stack(rows: list[Any], shape: tuple[int, ...], dtype: Any) -> np.ndarray:
     """Rows stacked into one array, or an empty one of ``shape`` (first dimension 0)."""
     if not rows:
@@ -161,7 +156,7 @@ def _pose_frames(tracker: Tracker) -> list[int]:
     for batch in tracker.backend.registry:
         for factor in batch.factors:
             for key in factor.keys():
-                kind, index = _symbol(key)
+                kind, index = key_symbol(key)
                 if kind == _POSE and index not in known:
                     extra.add(index)
     return frames + sorted(extra)
@@ -191,7 +186,7 @@ class _PriorRows:
 
     def add(self, b: int, factor: gtsam.NonlinearFactor, values: gtsam.Values) -> bool:
         """Record ``factor`` of batch ``b``; False when it is of no kind described here."""
-        keys = [_symbol(k) for k in factor.keys()]
+        keys = [key_symbol(k) for k in factor.keys()]
         try:
             if isinstance(factor, gtsam.PriorFactorPose3) and keys[0][0] == _POSE:
                 sigma = _sigmas(factor)

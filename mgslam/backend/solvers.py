@@ -30,6 +30,12 @@ def D(i: int) -> int:  # noqa: N802
     return gtsam.symbol("d", int(i))
 
 
+def key_symbol(key: int) -> tuple[str, int]:
+    """The kind (``"x"`` a pose, ``"d"`` a depth vector) and frame of a key."""
+    symbol = gtsam.Symbol(key)
+    return chr(symbol.chr()), symbol.index()
+
+
 @dataclass
 class UpdateStats:
     """What one backend update did."""
@@ -226,7 +232,7 @@ class ISAM2Backend(GraphBackend):
         for factor in factors:
             if not isinstance(factor, gtsam.LinearContainerFactor):
                 for key in factor.keys():
-                    if gtsam.Symbol(key).chr() == ord("x"):
+                    if key_symbol(key)[0] == "x":
                         self._nonlinear_poses.add(key)
                         if key in self._held_keys:
                             self._held_keys.discard(key)
@@ -243,7 +249,7 @@ class ISAM2Backend(GraphBackend):
             if key not in self._nonlinear_poses and key not in self._held_keys:
                 self._held_keys.add(key)
                 self._held.push_back(key)
-                if gtsam.Symbol(key).chr() == ord("d"):
+                if key_symbol(key)[0] == "d":
                     self._held_depths.push_back(key)
 
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
