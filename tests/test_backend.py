@@ -92,15 +92,23 @@ def test_loop_relinearization_tests_relative_poses_against_its_own_threshold(
     assert backend.relinearize(rigid=True) == expected
 
 
-def test_isam2_eliminates_the_newest_poses_last() -> None:
+def test_isam2_eliminates_poses_oldest_first_and_the_newest_last() -> None:
     backend, poses, _ = build("isam2")
     backend.RECENT_POSES = 2
     backend.update()
-    groups = backend._ordering()  # as the update passed it to ISAM2
-    assert [groups.at(X(i)) for i in range(FRAMES)] == [1, 1, 2, 2]
+
+    def groups(limit: int) -> list[int]:
+        ordering = backend._ordering(limit)
+        return [ordering.at(X(i)) for i in backend._poses]
+
+    # group numbers stay below ``limit`` (CCOLAMD's bound); older poses share group 1
+    assert groups(4) == [1, 2, 3, 3]
+    assert groups(3) == [1, 1, 2, 2]
     backend.add_pose(FRAMES, poses[-1].matrix())
-    backend._ordering()
-    assert [groups.at(X(i)) for i in range(FRAMES + 1)] == [1, 1, 1, 2, 2]
+    assert groups(5) == [1, 2, 3, 4, 4]
+    assert groups(3) == [1, 1, 1, 2, 2]
+    backend.update()  # CCOLAMD accepts them
+    assert np.all(np.isfinite(backend.pose(FRAMES)))
 
 
 def test_isam2_holds_the_linearization_point_of_container_only_variables() -> None:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mgslam.camera import Intrinsics
+from mgslam.data.base import load_rgb
 from mgslam.data.calib import read_calib, read_matrix
 from mgslam.data.detect import DATASET_KINDS, detect_kind, open_sequence, preset_for
 from mgslam.data.euroc import EurocReader
@@ -682,3 +683,21 @@ def test_prefetcher_keeps_order_and_raises_where_the_reader_failed() -> None:
     stopped.close()
     stopped._thread.join(timeout=5)
     assert not stopped._thread.is_alive()
+
+
+@pytest.mark.parametrize("layout", ["bgr", "bgra", "grey", "grey16", "bgr16"])
+def test_load_rgb_gives_rgb_uint8_for_every_png_layout(tmp_path: Path, layout: str) -> None:
+    bgr = np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+    image = {
+        "bgr": bgr,
+        "bgra": np.dstack([bgr, np.full((5, 7), 9, np.uint8)]),
+        "grey": bgr[:, :, 0],
+        "grey16": bgr[:, :, 0].astype(np.uint16) * 256,
+        "bgr16": bgr.astype(np.uint16) * 256,
+    }[layout]
+    path = tmp_path / f"{layout}.png"
+    assert cv2.imwrite(str(path), image)
+    expected = bgr[:, :, ::-1] if image.ndim == 3 else np.repeat(bgr[:, :, :1], 3, axis=2)
+    rgb = load_rgb(path)
+    assert rgb.dtype == np.uint8 and rgb.flags.c_contiguous
+    np.testing.assert_array_equal(rgb, expected)

@@ -224,7 +224,9 @@ class ISAM2Backend(GraphBackend):
         self._release_poses = False  # the next update relinearizes every moved pose
         self._batches_relinearized = 0  # scheduled since the last update
         self._groups = gtsam.KeyGroupMap()  # see _ordering
-        self._recent: list[int] = []  # the poses in the last group
+        self._poses: list[int] = []  # every pose, oldest first
+        self._pose_groups: dict[int, int] = {}  # the poses' groups in _groups
+        self._ordered: list[int] = []  # the poses given groups above 1
         self._estimates: dict[int, np.ndarray] = {}  # read since the last update
 
     def _factors_added(self, factors: list[gtsam.NonlinearFactor]) -> None:
@@ -371,8 +373,9 @@ class ISAM2Backend(GraphBackend):
         release, self._release_poses = self._release_poses, False
         held = self._held_depths if release else self._held
         try:
+            ordering = self._ordering(new_factors.keys().size())
             result = self.isam.update(
-                new_factors, self._new_values, remove, self._ordering(), held, None, release
+                new_factors, self._new_values, remove, ordering, held, None, release
             )
         except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
             raise MgslamError(f"iSAM2 update failed: {exc}") from None
@@ -397,25 +400,31 @@ class ISAM2Backend(GraphBackend):
             self._estimates[key] = self.isam.calculateEstimateVector(key)
         return self._estimates[key].copy()
 
-    def _ordering(self) -> gtsam.KeyGroupMap:
+    def _ordering(self, limit: int) -> gtsam.KeyGroupMap:
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
-        a dense factor on its host and targets, the Schur complement), then the older poses, the
-        ``RECENT_POSES`` newest last. Left to itself, COLAMD counts a 96-vector as one variable
-        and may put depth vectors into large separators; keeping the newest poses at the root
-        keeps the path each frame's update re-eliminates short (measured on the three-lap loop,
-        tracking only: 68 against 137 variables, a median update of 14 against 22 ms). CCOLAMD
-        needs group numbers below the number of variables it orders (as few as 3), hence three
-        groups, not one per pose."""
-        if self._new_poses:
-            self._recent.extend(self._new_poses)
-            self._new_poses = []
-            for i in self._recent[: -self.RECENT_POSES]:
+        a dense factor on its host and targets, the Schur complement), then the poses oldest
+        first, the ``RECENT_POSES`` newest last, together. Left to itself, COLAMD counts a
+        96-vector as one variable and may put depth vectors into large separators, and orders
+        old poses after newer ones: then the Bayes tree is a chain from the newest frames down
+        to old ones at the root, and every update re-eliminates all of it (measured on fr1/xyz
+        after 250 frames: 180 variables per update). In time order, an update re-eliminates
+        the path from its oldest host to the root. CCOLAMD needs group numbers below the number
+        of variables it orders, at least ``limit`` (the new factors' keys): poses further back
+        than that share group 1."""
+        new, self._new_poses = self._new_poses, []
+        self._poses.extend(new)
+        top = max(limit - 1, 2)
+        recent = self._poses[-self.RECENT_POSES :]
+        older = self._poses[-(self.RECENT_POSES + top - 2) : -self.RECENT_POSES] if top > 2 else []
+        groups = dict.fromkeys([*self._ordered, *new], 1)
+        groups.update((i, top - 1 - rank) for rank, i in enumerate(reversed(older)))
+        groups.update(dict.fromkeys(recent, top))
+        for i, group in groups.items():
+            if self._pose_groups.get(i) != group:
                 self._groups.erase(X(i))
-                self._groups.insert2(X(i), 1)
-            del self._recent[: -self.RECENT_POSES]
-            for i in self._recent:
-                self._groups.erase(X(i))
-                self._groups.insert2(X(i), 2)
+                self._groups.insert2(X(i), group)
+                self._pose_groups[i] = group
+        self._ordered = [i for i, group in groups.items() if group > 1]
         return self._groups
 
     def update(self, extra_iterations: int = 0) -> UpdateStats:

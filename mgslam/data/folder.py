@@ -338,10 +338,7 @@ class VideoReader(DecodedReader):
                     if index == 0:
                         raise MgslamError("cannot decode the first frame", self.root)
                     return
-                if bgr.ndim == 2:
-                    rgb = np.repeat(bgr[:, :, None], 3, axis=2)
-                else:
-                    rgb = np.ascontiguousarray(bgr[:, :, 2::-1])
-                yield self._frame(index, rgb, self.root)
+                code = cv2.COLOR_GRAY2RGB if bgr.ndim == 2 else cv2.COLOR_BGR2RGB
+                yield self._frame(index, cv2.cvtColor(bgr, code), self.root)
         finally:
             capture.release()
