@@ -127,11 +127,10 @@ class LKFlow:
         targets = np.asarray(targets)
         out = np.zeros((len(hosts), 2))
         conf = np.zeros(len(hosts))
-        pairs = np.stack([hosts, targets], axis=1) if len(hosts) else np.zeros((0, 2), int)
-        selections = [
-            np.nonzero((hosts == host) & (targets == target))[0]
-            for host, target in np.unique(pairs, axis=0)
-        ]
+        # the edges of each (host, target) pair, pairs in sorted order, edges in input order
+        order = np.lexsort((targets, hosts))
+        breaks = np.flatnonzero(np.diff(hosts[order]) | np.diff(targets[order])) + 1
+        selections = np.split(order, breaks) if len(order) else []
 
         def track(sel: np.ndarray) -> FlowResult:
             host, target = int(hosts[sel[0]]), int(targets[sel[0]])

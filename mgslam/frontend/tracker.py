@@ -579,15 +579,13 @@ class Tracker:
             np.concatenate([r[2] for r in requests]),
         )
         t = time.perf_counter()
-        start, placed = 0, []
-        newest = target == self.graph.frames[-1]
+        start, placed, measured = 0, [], []
         for host, host_ids, guesses in requests:
             part = slice(start, start + len(host_ids))
             start = part.stop
             flow, confidence = result.targets[part], result.confidence[part]
             keep = confidence > MIN_CONFIDENCE
-            if newest:  # positions in the newest frame start the next one
-                self._last_flow.update(host_ids[keep], flow[keep])
+            measured.append((host_ids[keep], flow[keep]))
             name = f"e{host}-{target}"
             if keep.sum() < MIN_EDGES:
                 if name in self.backend.registry:
@@ -603,6 +601,8 @@ class Tracker:
             placed.append(
                 (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
             )
+        if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
+            self._last_flow.update(*(np.concatenate(parts) for parts in zip(*measured)))
         self.backend.set_edges(BatchKind.WINDOW, target, placed)
         self.stats.timings["factors"] += time.perf_counter() - t
 
