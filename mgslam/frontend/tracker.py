@@ -602,7 +602,8 @@ class Tracker:
                 (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
             )
         if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
-            self._last_flow.update(*(np.concatenate(parts) for parts in zip(*measured)))
+            patch_ids, positions = zip(*measured, strict=True)
+            self._last_flow.update(np.concatenate(patch_ids), np.concatenate(positions))
         self.backend.set_edges(BatchKind.WINDOW, target, placed)
         self.stats.timings["factors"] += time.perf_counter() - t
 
