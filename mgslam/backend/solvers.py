@@ -404,11 +404,12 @@ class ISAM2Backend(GraphBackend):
         """Elimination groups of the re-eliminated variables: depth vectors first (each becomes
         a dense factor on its host and targets, the Schur complement), then the poses oldest
         first, the ``RECENT_POSES`` newest last, together. Left to itself, COLAMD counts a
-        96-vector as one variable and may put depth vectors into large separators, and orders
-        old poses after newer ones: then the Bayes tree is a chain from the newest frames down
-        to old ones at the root, and every update re-eliminates all of it (measured on fr1/xyz
-        after 250 frames: 180 variables per update). In time order, an update re-eliminates
-        the path from its oldest host to the root. CCOLAMD needs group numbers below the number
+        96-vector as one variable and may put depth vectors into large separators; with all
+        older poses in one group it ordered old poses after newer ones, so that the Bayes tree
+        became a chain from the newest frames down to old ones at the root, all of it
+        re-eliminated by every update (fr1/xyz, 400 frames: a median of 147 variables per
+        update, against 59 in time order). In time order, an update re-eliminates the path
+        from its oldest host to the root. CCOLAMD needs group numbers below the number
         of variables it orders, at least ``limit`` (the new factors' keys): poses further back
         than that share group 1."""
         new, self._new_poses = self._new_poses, []
