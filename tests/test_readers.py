@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 import types
 from pathlib import Path
 
@@ -683,6 +684,30 @@ def test_prefetcher_keeps_order_and_raises_where_the_reader_failed() -> None:
     stopped.close()
     stopped._thread.join(timeout=5)
     assert not stopped._thread.is_alive()
+
+
+def test_prefetcher_starts_no_read_while_held_unless_the_consumer_waits() -> None:
+    from mgslam.data.prefetch import Prefetcher
+
+    pulled: list[int] = []
+
+    def source():
+        for i in range(10):
+            pulled.append(i)
+            yield i
+
+    items = Prefetcher(source(), depth=2)
+    time.sleep(0.3)  # two items queued, a third waiting for room
+    assert pulled == [0, 1, 2]
+    items.hold()
+    assert next(items) == 0  # room for the third; no fourth read while held
+    time.sleep(0.3)
+    assert pulled == [0, 1, 2]
+    items.release()
+    time.sleep(0.3)
+    assert pulled == [0, 1, 2, 3]
+    items.hold()  # a consumer waiting on an empty queue releases the reader: no deadlock
+    assert list(items) == list(range(1, 10))
 
 
 @pytest.mark.parametrize("layout", ["bgr", "bgra", "grey", "grey16", "bgr16"])

@@ -1,7 +1,8 @@
 """Reading ahead: frames are decoded on a worker thread while the tracker works on the last one.
 
-Image decoding and resizing release the GIL, so on two cores reading costs the tracker nothing.
-Errors raised by the reader reach the consumer at the position they occurred.
+Image decoding and resizing release the GIL, so on two cores reading costs the tracker little;
+``hold`` keeps the worker from starting a read while the consumer needs both cores. Errors raised
+by the reader reach the consumer at the position they occurred.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ class Prefetcher(Iterator[T], Generic[T]):
     def __init__(self, source: Iterable[T], depth: int = 4):
         self._queue: queue.Queue = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
+        self._go = threading.Event()  # cleared by hold: no new read starts
+        self._go.set()
         self._finished = False
         self._thread = threading.Thread(
             target=self._run, args=(iter(source),), name="reader", daemon=True
@@ -38,16 +41,30 @@ class Prefetcher(Iterator[T], Generic[T]):
 
     def _run(self, source: Iterator[T]) -> None:
         try:
-            for item in source:
+            while not self._stop.is_set():
+                if not self._go.wait(timeout=0.1):
+                    continue
+                item = next(source, _END)
+                if item is _END:
+                    break
                 if not self._put((item, None)):
                     return
             self._put((_END, None))
         except BaseException as exc:  # noqa: BLE001 - handed to the consumer
             self._put((_END, exc))
 
+    def hold(self) -> None:
+        """Start no new read until ``release``, or until the consumer waits for an item."""
+        self._go.clear()
+
+    def release(self) -> None:
+        self._go.set()
+
     def __next__(self) -> T:
         if self._finished:
             raise StopIteration
+        if self._queue.empty():
+            self._go.set()  # a held reader would never fill it
         item, error = self._queue.get()
         if item is _END:
             self._finished = True
@@ -59,4 +76,5 @@ class Prefetcher(Iterator[T], Generic[T]):
     def close(self) -> None:
         """Stop reading ahead (the worker ends at its next item)."""
         self._stop.set()
+        self._go.set()
         self._finished = True

@@ -138,6 +138,8 @@ class Tracker:
         self._confirmed: set[int] = set()
         self._window_edges: dict[str, None] = {}  # names of the window batches, in order
         self.keyframe_listeners: list[KeyframeListener] = []
+        # called once a tracked frame's patch flow is done: the work left is single-threaded
+        self.on_flow_done: Callable[[], None] | None = None
         self.initialized = False  # once tracking has started; it stays True after a loss
         self.relocalizing = False  # lost: initializing a new segment
         self._segment_start = 0  # index in graph.frames of the current segment's first frame
@@ -495,6 +497,8 @@ class Tracker:
                 requests.append((h, ids[sel], guesses[sel]))
         self._measure_edges(n, requests)
         timings["flow"] += time.perf_counter() - t2
+        if self.on_flow_done is not None:
+            self.on_flow_done()
         self._add_frame_patches(frame, n)
         t3 = time.perf_counter()
         self.backend.update()
