@@ -7,18 +7,20 @@ from pathlib import Path
 from mgslam.data.base import SequenceReader
 from mgslam.data.euroc import EurocReader
 from mgslam.data.folder import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, ImageFolderReader, VideoReader
+from mgslam.data.kitti import KittiReader, kitti_image_folder
 from mgslam.data.replica import ReplicaReader
 from mgslam.data.scannet import ScannetReader
 from mgslam.data.tum import TumReader
 from mgslam.errors import MgslamError
 
-DATASET_KINDS = ("tum", "euroc", "replica", "scannet", "images", "video")
+DATASET_KINDS = ("tum", "euroc", "replica", "scannet", "kitti", "images", "video")
 
 LAYOUTS = (
     "tum (rgb.txt)",
     "euroc (mav0/cam0/data.csv)",
     "replica (results/ and traj.txt)",
     "scannet (color/ and intrinsic/)",
+    "kitti (image_0/, image_2/ or image_l/ and calib.txt)",
     "images (a folder of png/jpg/jpeg/bmp files)",
     f"video (a {'/'.join(e[1:] for e in VIDEO_EXTENSIONS)} file)",
 )
@@ -28,6 +30,7 @@ _PRESETS = {
     "euroc": "euroc",
     "replica": "replica",
     "scannet": "scannet",
+    "kitti": "kitti",
     "images": "default",
     "video": "default",
 }
@@ -58,6 +61,8 @@ def detect_kind(path: str | Path) -> str:
         return "replica"
     if (path / "color").is_dir() and (path / "intrinsic").is_dir():
         return "scannet"
+    if kitti_image_folder(path) is not None and (path / "calib.txt").is_file():
+        return "kitti"
     try:
         entries = list(path.iterdir())
     except OSError as exc:
@@ -89,7 +94,9 @@ def open_sequence(
 
     ``calib`` (a one-line calibration file) replaces the dataset's intrinsics and is required
     for image folders and videos; ``gt`` names a ground-truth trajectory file; ``rate`` (Hz) sets
-    the frame rate of sequences without timestamps (images, replica, scannet; video: its fps).
+    the frame rate of sequences without timestamps (images, replica, scannet, kitti without
+    times.txt; video: its fps). KITTI frames keep their aspect ratio inside ``width`` x
+    ``height`` (see ``KittiReader``).
     """
     path = Path(path)
     if kind is None:
@@ -111,4 +118,6 @@ def open_sequence(
         return ReplicaReader(path, width, height, calib=calib, gt=gt, **extra)
     if kind == "scannet":
         return ScannetReader(path, width, height, calib=calib, gt=gt, **extra)
+    if kind == "kitti":
+        return KittiReader(path, width, height, calib=calib, gt=gt, **extra)
     return ImageFolderReader(path, width, height, calib=calib, gt=gt, **extra)

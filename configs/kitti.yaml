@@ -1,0 +1,8 @@
+# KITTI odometry (10 Hz, rectified grey 1241x376 or 1226x370, P0 from calib.txt).
+# Frames keep their aspect ratio: the reader scales them to fit inside width x height, so this
+# box gives 1024x310 (1226x370: 1024x309), about the pixel count of the 640x480 the tracker's
+# defaults are tuned for. At 640 wide (640x194) the curve of kitti_clip2 drifted to 5.2 m ATE,
+# against 0.33 m here (../shared/data/real, --no-loop --no-map).
+data:
+  width: 1024
+  height: 480
