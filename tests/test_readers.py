@@ -641,8 +641,8 @@ def test_detect_tum_and_kind_override(tmp_path: Path) -> None:
     root = tmp_path / "rgbd_dataset_freiburg2_desk"
     make_tum(root)
     assert detect_kind(root) == "tum"
-    with pytest.raises(MgslamError, match="unknown dataset kind 'kitti'.*tum, euroc"):
-        open_sequence(root, kind="kitti")
+    with pytest.raises(MgslamError, match="unknown dataset kind 'nuscenes'.*tum, euroc"):
+        open_sequence(root, kind="nuscenes")
     calib = tmp_path / "calib.txt"
     calib.write_text("50 50 31.5 23.5\n")
     reader = open_sequence(root / "rgb", kind="images", calib=calib, width=W, height=H)
@@ -652,17 +652,18 @@ def test_detect_tum_and_kind_override(tmp_path: Path) -> None:
 
 
 def test_presets() -> None:
-    assert DATASET_KINDS == ("tum", "euroc", "replica", "scannet", "images", "video")
+    assert DATASET_KINDS == ("tum", "euroc", "replica", "scannet", "kitti", "images", "video")
     assert [preset_for(k) for k in DATASET_KINDS] == [
         "tum",
         "euroc",
         "replica",
         "scannet",
+        "kitti",
         "default",
         "default",
     ]
     with pytest.raises(MgslamError, match="unknown dataset kind"):
-        preset_for("kitti")
+        preset_for("nuscenes")
 
 
 def test_prefetcher_keeps_order_and_raises_where_the_reader_failed() -> None:

@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "path",
         nargs="?",
         metavar="PATH",
-        help="dataset folder or video file (TUM, EuRoC, Replica, ScanNet, images, video)",
+        help="dataset folder or video file (TUM, EuRoC, Replica, ScanNet, KITTI, images, video)",
     )
     p.add_argument(
         "--backend",
@@ -61,7 +61,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--dataset",
         metavar="KIND",
         default=None,
-        help="dataset kind instead of detecting it: tum, euroc, replica, scannet, images, video",
+        help="dataset kind instead of detecting it: tum, euroc, replica, scannet, kitti, images, "
+        "video",
     )
     p.add_argument(
         "--calib", metavar="FILE", help="intrinsics file: one line 'fx fy cx cy [k1 k2 p1 p2]'"
