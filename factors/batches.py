@@ -133,6 +133,13 @@ class BatchRegistry:
         self.commit(result.getNewFactorsIndices())
         return result
 
+    def reschedule_all(self) -> None:
+        """Schedule every batch anew, for a solver rebuilt from scratch (no slots to remove)."""
+        self._scheduled = {id(b): b for b in self._batches.values()}
+        self._remove.clear()
+        for batch in self._batches.values():
+            batch.indices = []
+
     def is_pending(self, name: str) -> bool:
         """Whether batch ``name``'s current factors still await the next update."""
         batch = self._get(name)

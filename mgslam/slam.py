@@ -149,7 +149,10 @@ def run_slam(
     if tracker.initialized:
         tracker.finish()
     if closer is not None:
-        closer.finish(tracker if tracker.initialized else None)  # the last loops, then poses
+        if failure is None:
+            closer.finish(tracker if tracker.initialized else None)  # the last loops, then poses
+        else:  # no more optimization after an error: the outputs keep what was tracked
+            closer.close()
     elapsed = time.perf_counter() - started
     if processed == 0:
         raise failure or MgslamError("empty sequence: no frames to track", reader.root)
@@ -191,11 +194,13 @@ def run_slam(
         if tracker.initialized
         else sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records}),
         "segments": tracker.stats.segments,
+        "segment_depths": tracker.stats.segment_depths,
         "interrupted": interrupted,
         "skipped_frames": list(getattr(reader, "skipped", [])),
         "variables": backend.num_variables(),
         "factors": backend.num_factors(),
         "edges": int(sum(len(e.patches) for e in tracker.graph.edges.values())),
+        "solver_recoveries": backend.recoveries,
         "loops": [],
         "time_s": elapsed,
         "fps": processed / elapsed if elapsed > 0 else 0.0,

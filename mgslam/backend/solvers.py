@@ -7,8 +7,10 @@ Edges enter as ``PairEdges`` measurements; each backend chooses the factor form 
 
 from __future__ import annotations
 
+import re
+import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +36,22 @@ def key_symbol(key: int) -> tuple[str, int]:
     """The kind (``"x"`` a pose, ``"d"`` a depth vector) and frame of a key."""
     symbol = gtsam.Symbol(key)
     return chr(symbol.chr()), symbol.index()
+
+
+def solver_message(exc: BaseException) -> str:
+    """gtsam's (multi-line) exception text as one line: its first paragraph."""
+    paragraph = str(exc).strip().split("\n\n")[0]
+    return " ".join(paragraph.split())
+
+
+def named_key(message: str) -> int | None:
+    """The variable a gtsam error message names (``(Symbol: d209)``), if any."""
+    match = re.search(r"Symbol: ([a-z])(\d+)", message)
+    return gtsam.symbol(match.group(1), int(match.group(2))) if match else None
+
+
+def _warn(message: str) -> None:
+    print(message, file=sys.stderr)
 
 
 @dataclass
@@ -69,6 +87,9 @@ class GraphBackend:
     registry: BatchRegistry = field(default_factory=BatchRegistry)
     estimate: gtsam.Values = field(default_factory=gtsam.Values)  # BatchBackend; iSAM2 per key
     history: list[UpdateStats] = field(default_factory=list)
+    # solver failures the backend recovered from: update number, error, variables anchored
+    recoveries: list[dict[str, Any]] = field(default_factory=list)
+    warn: Callable[[str], None] = _warn
 
     def __post_init__(self) -> None:
         self._new_values = gtsam.Values()
@@ -209,14 +230,7 @@ class ISAM2Backend(GraphBackend):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        params = gtsam.ISAM2Params()
-        # The reprojection factors are linear containers: ISAM2's own relinearization would only
-        # re-shift them, so it relinearizes only the poses of nonlinear factors (the gauge and
-        # the anchors) past this threshold and holds every other variable (see ``_held``).
-        params.setRelinearizeThreshold(0.1)
-        params.relinearizeSkip = self.relinearize_skip
-        params.enableRelinearization = True
-        self.isam = gtsam.ISAM2(params)
+        self.isam = self._new_isam()
         self._nonlinear_poses: set[int] = set()  # pose keys of factors other than containers
         self._held = gtsam.KeyList()  # every other variable: ISAM2 keeps its linearization point
         self._held_depths = gtsam.KeyList()  # the depth vectors among them
@@ -228,6 +242,16 @@ class ISAM2Backend(GraphBackend):
         self._pose_groups: dict[int, int] = {}  # the poses' groups in _groups
         self._ordered: list[int] = []  # the poses given groups above 1
         self._estimates: dict[int, np.ndarray] = {}  # read since the last update
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        # The reprojection factors are linear containers: ISAM2's own relinearization would only
+        # re-shift them, so it relinearizes only the poses of nonlinear factors (the gauge and
+        # the anchors) past this threshold and holds every other variable (see ``_held``).
+        params.setRelinearizeThreshold(0.1)
+        params.relinearizeSkip = self.relinearize_skip
+        params.enableRelinearization = True
+        return gtsam.ISAM2(params)
 
     def _factors_added(self, factors: list[gtsam.NonlinearFactor]) -> None:
         """Poses of nonlinear factors are relinearized by ISAM2: no longer held."""
@@ -372,17 +396,90 @@ class ISAM2Backend(GraphBackend):
         # where the containers' shift (identity chart) would no longer be accurate
         release, self._release_poses = self._release_poses, False
         held = self._held_depths if release else self._held
+        ordering = self._ordering(new_factors.keys().size())
         try:
-            ordering = self._ordering(new_factors.keys().size())
             result = self.isam.update(
                 new_factors, self._new_values, remove, ordering, held, None, release
             )
+            self.registry.commit(list(result.getNewFactorsIndices()))
         except RuntimeError as exc:  # gtsam raises IndeterminantLinearSystem and others
-            raise MgslamError(f"iSAM2 update failed: {exc}") from None
-        self.registry.commit(list(result.getNewFactorsIndices()))
+            result = self._recover(exc, new_factors)
         self._new_values = gtsam.Values()
         self._estimates = {}
         return result, new_factors.size(), len(remove)
+
+    def _recover(
+        self, exc: RuntimeError, new_factors: gtsam.NonlinearFactorGraph
+    ) -> gtsam.ISAM2Result:
+        """A failed update leaves ISAM2 half-changed: rebuild it from every batch's factors at
+        its linearization point. Where the graph itself is ill-posed, anchor more and more
+        variables with weak priors at their current values (the variable gtsam named, then
+        those of the new factors, then all) until it solves; the anchors stay, as batches."""
+        message = solver_message(exc)
+        values = self._rebuild_point()
+        named = named_key(message)
+        stages: list[list[int]] = [
+            [],
+            [named] if named is not None and values.exists(named) else [],
+            sorted(set(new_factors.keys()) | set(self._new_values.keys())),
+            sorted(values.keys()),
+        ]
+        anchored: list[int] = []
+        for stage in stages:
+            fresh = [k for k in stage if k not in anchored]
+            if stage and not fresh:
+                continue
+            if fresh:
+                self._anchor(fresh, values)
+                anchored.extend(fresh)
+            self.registry.reschedule_all()
+            graph, _ = self.registry.pending()
+            isam = self._new_isam()
+            try:
+                result = isam.update(graph, values, [], self._groups, self._held, None, False)
+            except RuntimeError:
+                continue
+            self.isam = isam
+            self.registry.commit(list(result.getNewFactorsIndices()))
+            names = [gtsam.DefaultKeyFormatter(k) for k in anchored]
+            self.recoveries.append(
+                {"update": len(self.history), "error": message, "anchored": names}
+            )
+            what = f", {len(names)} variable(s) anchored ({', '.join(names[:4])})" if names else ""
+            self.warn(f"warning: iSAM2 update failed ({message}); solver rebuilt{what}")
+            return result
+        raise MgslamError(f"iSAM2 update failed and could not be recovered: {message}")
+
+    def _rebuild_point(self) -> gtsam.Values:
+        """Every variable at the linearization point of the (failed) ISAM2, new ones at their
+        initial values; the linear containers carry their own points, so re-solving from here
+        gives the last solution back."""
+        theta = self.isam.getLinearizationPoint()
+        values = gtsam.Values()
+        for key in self._keys:
+            source = theta if theta.exists(key) else self._new_values
+            if key_symbol(key)[0] == "x":
+                values.insert(key, source.atPose3(key))
+            else:
+                values.insert(key, source.atVector(key))
+        return values
+
+    def _anchor(self, keys: list[int], values: gtsam.Values) -> None:
+        """Weak priors on ``keys`` at ``values``: poses as the anchors of dropped frames (unit
+        sigma), depth vectors as their depth priors (a sigma as large as the value)."""
+        factors: list[gtsam.NonlinearFactor] = []
+        for key in keys:
+            if key_symbol(key)[0] == "x":
+                noise = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+                factors.append(gtsam.PriorFactorPose3(key, values.atPose3(key), noise))
+            else:
+                vector = values.atVector(key)
+                sigmas = np.maximum(np.abs(vector), 1e-3)
+                noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+                factors.append(gtsam.PriorFactorVector(key, vector, noise))
+        self.set_batch(
+            f"recovery{len(self.recoveries)}-{len(self.registry)}", BatchKind.PRIOR, factors
+        )
 
     # iSAM2 gives single estimates cheaply; the tracker reads a few dozen of them per frame,
     # many twice, so they are kept until the next update
@@ -477,7 +574,7 @@ class BatchBackend(GraphBackend):
                 self.registry.graph(), values, params
             ).optimize()
         except RuntimeError as exc:
-            raise MgslamError(f"Levenberg-Marquardt failed: {exc}") from None
+            raise MgslamError(f"Levenberg-Marquardt failed: {solver_message(exc)}") from None
         stats = UpdateStats(time.perf_counter() - start, added, len(remove))
         self.history.append(stats)
         return stats
@@ -490,7 +587,7 @@ def _split(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def make_backend(kind: str, config: Mapping) -> GraphBackend:
     """The backend named ``kind`` ('isam2' or 'batch') configured from the backend section."""
-    options = dict(
+    options: dict[str, Any] = dict(
         relinearize_threshold=config["relinearize_threshold"],
         relinearize_skip=config["relinearize_skip"],
         depth_relinearize_threshold=config["depth_relinearize_threshold"],

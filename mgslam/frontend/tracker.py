@@ -95,6 +95,9 @@ class TrackerStats:
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     lost: list[int] = field(default_factory=list)
     segments: list[int] = field(default_factory=list)  # the first frame of each segment
+    # per segment: its first frame, the median scene depth (map units) it started at and, for a
+    # later segment, the depth of the segment it continues (the two agree by construction)
+    segment_depths: list[dict[str, float | int | None]] = field(default_factory=list)
 
 
 class Tracker:
@@ -345,19 +348,23 @@ class Tracker:
         first_frame, _ = self._init_buffer[0]
         last_frame, last_grey = self._init_buffer[-1]
         i0, i1 = first_frame.index, last_frame.index
+        # patches of frame 0: the best-conditioned inliers, with triangulated depths
+        idx = np.nonzero(good)[0][ok]
+        order = np.argsort(-self._init_conf[idx], kind="stable")[: self.cfg["patches_per_frame"]]
+        sel, kept = idx[order], np.nonzero(ok)[0][order]  # into the tracks and into pts
         pose0, gauge = np.eye(4), "gauge"
-        if self.relocalizing:  # continue where the motion model left the camera, at the old depth
+        if self.relocalizing:  # continue where the motion model left the camera, at the depth of
+            # the old segment's patches, which the new segment's patches take on
             reference, relative = self._anchor
             pose0 = self.backend.pose(reference) @ relative
-            scale = self._anchor_depth / float(np.median(depth0[ok]))
+            scale = self._anchor_depth / float(np.median(depth0[kept]))
             t_10[:3, 3] *= scale
-            pts *= scale
-            depth0 = depth0 * scale
+            pts = pts * scale  # a new array: depth0 was a view of the unscaled points
+            depth0 = pts[:, 2]
             gauge = f"gauge{i0}"
             self._close_segment()
         pose1 = pose0 @ invert_pose(t_10)
         # intermediate frames: PnP on the triangulated points, kept relative to frame 0
-        idx = np.nonzero(good)[0][ok]
         for (frame, _), track in zip(self._init_buffer[1:-1], self._init_tracks[1:-1], strict=True):
             rel = self._pnp(pts[ok], track[idx], None)[0]
             record = next(r for r in self.records if r.frame == frame.index)
@@ -366,12 +373,8 @@ class Tracker:
         for record in self.records[-len(self._init_buffer) :]:
             if record.frame in (i0, i1):
                 record.reference = record.relative = None
-        # patches of frame 0: the best-conditioned inliers, with triangulated depths
-        count = self.cfg["patches_per_frame"]
-        order = np.argsort(-self._init_conf[idx], kind="stable")[:count]
-        sel = idx[order]
         centres0 = self._init_tracks[0][sel]
-        inv0 = 1.0 / depth0[ok][order]
+        inv0 = 1.0 / depth0[kept]
         first_grey = self._init_buffer[0][1]
         self.images[i0] = first_grey
         self.images[i1] = last_grey
@@ -384,6 +387,13 @@ class Tracker:
         self.backend.add_pose(i1, pose1)
         self.backend.add_depths(i0, ids0, inv0)
         self._add_depth_priors(i0, ids0, inv0)
+        self.stats.segment_depths.append(
+            {
+                "frame": i0,
+                "depth": 1.0 / float(np.median(self.backend.host_depths(i0))),
+                "previous_depth": self._anchor_depth if gauge != "gauge" else None,
+            }
+        )
         prior = gtsam.PriorFactorPose3(
             X(i0), gtsam.Pose3(pose0), gtsam.noiseModel.Isotropic.Sigma(6, self.pose_prior_sigma)
         )

@@ -1,9 +1,14 @@
 """The loop closer: a keyframe listener of the tracker with an embedding/verification worker.
 
 On the tracking thread the listener only queues the keyframe (image, patch centres) and applies
-loops that the worker has verified since: loop batches in both directions, then the global
-optimization. The worker embeds queued keyframes in batches, searches candidates among the
-older keyframes and verifies them (flow magnitude, pycolmap two-view geometry).
+the loops verified for older keyframes: loop batches in both directions, then the global
+optimization. The worker embeds queued keyframes in fixed batches of ``batch_size``, searches
+candidates among the older keyframes and verifies them (flow magnitude, pycolmap two-view
+geometry).
+
+The schedule does not depend on thread timing, so runs repeat exactly: the loops of the keyframe
+at position ``p`` are applied when the keyframe at ``p + batch_size`` arrives (the tracking thread
+waits for the worker if it is behind), the rest at ``finish``.
 """
 
 from __future__ import annotations
@@ -94,7 +99,10 @@ class LoopCloser:
         self._matrix = np.zeros((0, 0), dtype=np.float32)
         self._last_loop: int | None = None  # entry position of the last verified new keyframe
         self._queue: queue.Queue[_Entry | None] = queue.Queue()
-        self._proposals: queue.Queue[LoopProposal] = queue.Queue()
+        self._queued = 0  # keyframes handed to the worker
+        self._done = 0  # keyframes the worker has searched (guarded by _progress)
+        self._progress = threading.Condition()
+        self._proposals: list[tuple[int, LoopProposal]] = []  # (position, proposal), in order
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._work, name="loop-closer", daemon=True)
         self._thread.start()
@@ -116,7 +124,8 @@ class LoopCloser:
                 tracker.graph.centre[ids].copy(),
             )
         )
-        self._apply_ready(tracker)
+        self._queued += 1
+        self._apply_ready(tracker, self._queued - self.batch_size)
 
     def finish(self, tracker: Tracker | None) -> None:
         """Wait for the worker to handle every queued keyframe and close the remaining loops."""
@@ -125,7 +134,7 @@ class LoopCloser:
             self._thread.join()
         self._check_worker()
         if tracker is not None:
-            self._apply_ready(tracker)
+            self._apply_ready(tracker, self._queued)
 
     def close(self) -> None:
         """Stop the worker without closing further loops (after an error elsewhere)."""
@@ -172,12 +181,18 @@ class LoopCloser:
             error, self._error = self._error, None
             raise error
 
-    def _apply_ready(self, tracker: Tracker) -> None:
-        while True:
-            try:
-                proposal = self._proposals.get_nowait()
-            except queue.Empty:
-                return
+    def _apply_ready(self, tracker: Tracker, searched: int) -> None:
+        """Apply the loops of the first ``searched`` keyframes, waiting for the worker to have
+        searched them (their batches are complete by then: see the module docstring)."""
+        if searched <= 0:
+            return
+        with self._progress:
+            while self._done < searched and self._error is None and self._thread.is_alive():
+                self._progress.wait(timeout=0.5)
+            ready = [p for position, p in self._proposals if position < searched]
+            self._proposals = [(pos, p) for pos, p in self._proposals if pos >= searched]
+        self._check_worker()
+        for proposal in ready:
             self._apply(tracker, proposal)
 
     def _apply(self, tracker: Tracker, p: LoopProposal) -> None:
@@ -220,41 +235,43 @@ class LoopCloser:
     # worker thread --------------------------------------------------------------------------
     def _work(self) -> None:
         try:
-            while True:
-                item = self._queue.get()
-                if item is None:
-                    return
-                batch, stop = [item], False
-                while len(batch) < self.batch_size:
-                    try:
-                        more = self._queue.get_nowait()
-                    except queue.Empty:
-                        break
-                    if more is None:
+            stop = False
+            while not stop:
+                batch: list[_Entry] = []
+                while len(batch) < self.batch_size:  # a full batch, or what is left at the end
+                    item = self._queue.get()
+                    if item is None:
                         stop = True
                         break
-                    batch.append(more)
+                    batch.append(item)
+                if not batch:
+                    break
                 vectors = self.embedder.embed_images([e.image for e in batch])
                 for entry, vector in zip(batch, vectors, strict=True):
                     entry.image = None
                     entry.embedding = vector
-                    self._detect(entry)
+                    proposal = self._detect(entry)
                     self._append(entry)
-                if stop:
-                    return
+                    with self._progress:
+                        if proposal is not None:
+                            self._proposals.append((len(self._entries) - 1, proposal))
+                        self._done = len(self._entries)
+                        self._progress.notify_all()
         except BaseException as exc:  # noqa: BLE001 - handed to the tracking thread
-            self._error = exc
+            with self._progress:
+                self._error = exc
+                self._progress.notify_all()
 
     def _append(self, entry: _Entry) -> None:
         self._entries.append(entry)
         row = entry.embedding[None].astype(np.float32)
         self._matrix = row if len(self._matrix) == 0 else np.concatenate([self._matrix, row])
 
-    def _detect(self, entry: _Entry) -> None:
+    def _detect(self, entry: _Entry) -> LoopProposal | None:
         """Search and verify candidates of ``entry`` among the entries before it."""
         position = len(self._entries)
         if self._last_loop is not None and position - self._last_loop <= self.cooldown:
-            return
+            return None
         candidates = find_candidates(
             self._matrix, entry.embedding, self.r_recent, self.tau_sim, self.max_candidates
         )
@@ -271,5 +288,5 @@ class LoopCloser:
             )
             self.counts["verified"] += 1
             self._last_loop = position
-            self._proposals.put(LoopProposal(entry, old, similarity, result, targets, conf))
-            return
+            return LoopProposal(entry, old, similarity, result, targets, conf)
+        return None

@@ -1,0 +1,178 @@
+"""Runs that must not end early, and reruns that repeat: the regressions of the crashes on real
+footage with loop closure (an iSAM2 IndeterminateSystemException, then a "key already exists"
+from the next update) and of loop closures applied at timing-dependent moments."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.batches import BatchKind
+from mgslam.backend import solvers
+from mgslam.backend.solvers import D, ISAM2Backend, X
+from mgslam.config import load_config
+from mgslam.data.frame import Frame
+from mgslam.data.memory import FrameList
+from mgslam.eval.trajectory import Trajectory, read_tum
+from mgslam.slam import run_slam
+
+SIZE = (160, 120)
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+RPY = REAL / "rgbd_dataset_freiburg1_rpy"
+
+
+def _loop_room(indices: list[int]) -> FrameList:
+    """Frames of the built-in room along its loop path (small), in the order given."""
+    from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
+
+    intrinsics = synthetic_intrinsics(*SIZE)
+    scene = build_scene(0)
+    path = camera_path("loop", 400, 15.0, 0)
+    frames = [
+        Frame(k, k / 15.0, render_view(scene, path.poses[i], intrinsics)[0], intrinsics)
+        for k, i in enumerate(indices)
+    ]
+    stamps = np.arange(len(indices)) / 15.0
+    return FrameList(frames, Trajectory(stamps, path.poses[indices]))
+
+
+def _config(**sections: dict) -> dict:
+    layer: dict = {"loop": {"enabled": False}, "mapping": {"enabled": False}}
+    for key, value in sections.items():
+        layer.setdefault(key, {}).update(value)
+    return load_config("synthetic", overrides=[layer])
+
+
+def test_new_segments_continue_at_the_old_scene_depth(tmp_path: Path) -> None:
+    """Two jumps to unseen views start two new segments, each at the scene depth the one before
+    ended at. The depths of a restart were scaled twice (a view of the triangulated points was
+    scaled in place, then again), so a chain of restarts on fr1/rpy shrank the scene to 0.006 of
+    its depth until iSAM2 found the system indeterminate."""
+    reader = _loop_room([*range(18), *range(200, 216), *range(100, 116)])
+    summary = run_slam(reader, _config(), tmp_path / "run", progress=False).summary
+    depths = summary["segment_depths"]
+    assert [d["frame"] for d in depths] == summary["segments"] and len(depths) == 3
+    assert depths[0]["previous_depth"] is None
+    for segment in depths[1:]:  # measured: equal to 1e-4 (a median of 96 inverses)
+        assert segment["depth"] == pytest.approx(segment["previous_depth"], rel=1e-3)
+    assert depths[-1]["depth"] < 2.0 * depths[0]["depth"]  # measured 1.06 (2.9 and 17 before)
+
+
+def _indeterminate_backend(messages: list[str]) -> tuple[ISAM2Backend, np.ndarray]:
+    """A backend whose next update has a depth vector no factor constrains."""
+    backend = ISAM2Backend(warn=messages.append)
+    backend.add_pose(0, np.eye(4))
+    prior = gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
+    backend.set_batch("gauge", BatchKind.PRIOR, [prior])
+    backend.update()
+    pose = np.eye(4)
+    pose[:3, 3] = [0.3, 0.0, 0.1]
+    backend.add_pose(1, pose)
+    backend.add_depths(1, np.arange(3), np.full(3, 0.5))
+    point = gtsam.Values()
+    point.insert(X(1), gtsam.Pose3(pose))
+    point.insert(D(1), np.full(3, 0.5))
+    # constrains the pose fully, the depth vector not at all
+    linear = gtsam.JacobianFactor(
+        X(1), np.eye(6), D(1), np.zeros((6, 3)), np.zeros(6), gtsam.noiseModel.Unit.Create(6)
+    )
+    backend.set_batch("e0-1", BatchKind.WINDOW, [gtsam.LinearContainerFactor(linear, point)])
+    return backend, pose
+
+
+def test_indeterminate_update_is_recovered_and_the_graph_goes_on() -> None:
+    messages: list[str] = []
+    backend, pose = _indeterminate_backend(messages)
+    backend.update()  # raised IndeterminateSystemException (near d1) and ended the run
+    assert len(backend.recoveries) == 1
+    event = backend.recoveries[0]
+    assert "Indeterminate" in event["error"] and "d1" in event["anchored"]
+    assert len(messages) == 1 and "\n" not in messages[0]
+    assert messages[0].startswith("warning: iSAM2 update failed")
+    np.testing.assert_allclose(backend.pose(1), pose, atol=1e-9)
+    np.testing.assert_allclose(backend.host_depths(1), 0.5, atol=1e-9)
+    # the next update adds new variables once: the failed update's were not inserted twice
+    backend.add_pose(2, pose)
+    backend.set_batch(
+        "a2",
+        BatchKind.PRIOR,
+        [gtsam.PriorFactorPose3(X(2), gtsam.Pose3(pose), gtsam.noiseModel.Isotropic.Sigma(6, 1))],
+    )
+    backend.update()
+    assert len(backend.recoveries) == 1
+    np.testing.assert_allclose(backend.pose(2), pose, atol=1e-9)
+
+
+class _FailingOnce:
+    """An ISAM2 whose ``fail_at``-th update is applied and then reported failed, as gtsam leaves
+    an ISAM2 whose elimination threw: variables and factors added, the Bayes tree half-changed."""
+
+    calls = 0
+
+    def __init__(self, isam: gtsam.ISAM2, fail_at: int):
+        self._isam, self._fail_at = isam, fail_at
+
+    def __getattr__(self, name: str):
+        return getattr(self._isam, name)
+
+    def update(self, *args):
+        result = self._isam.update(*args)
+        _FailingOnce.calls += 1
+        if _FailingOnce.calls == self._fail_at:
+            raise RuntimeError(
+                "\nIndeterminate linear system detected while working near variable\n"
+                "7205759403792793809 (Symbol: d5).\n\nThrown when a linear system is ill-posed."
+            )
+        return result
+
+
+def test_a_solver_failure_mid_run_does_not_end_it(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The run goes on after the failure, counts it in the summary and warns in one line."""
+    made = solvers.ISAM2Backend._new_isam
+    _FailingOnce.calls = 0
+    monkeypatch.setattr(
+        solvers.ISAM2Backend, "_new_isam", lambda self: _FailingOnce(made(self), fail_at=25)
+    )
+    reader = _loop_room(list(range(40)))
+    result = run_slam(reader, _config(), tmp_path / "run", progress=False)
+    summary = result.summary
+    assert summary["frames"] == 40 and not summary["interrupted"] and "error" not in summary
+    assert len(summary["solver_recoveries"]) == 1
+    assert summary["solver_recoveries"][0]["anchored"] == []  # the rebuild alone solved it
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "iSAM2" in line]
+    assert len(warnings) == 1 and "(Symbol: d5)" in warnings[0]
+    assert len(read_tum(tmp_path / "run" / "trajectory.tum")) == 40
+    assert summary["ate"]["ate.rmse"] < 0.05  # measured 0.006 m, as without the failure
+
+
+@pytest.mark.slow
+def test_pinned_reruns_with_loop_closure_are_identical_on_real_footage(tmp_path: Path) -> None:
+    """Loops are applied a fixed number of keyframes after the keyframe that found them, so the
+    worker thread's timing cannot change a run."""
+    if not RPY.is_dir():
+        pytest.skip(f"{RPY} is absent (the real development data lies beside the repository)")
+    from mgslam.data.detect import open_sequence
+
+    config = load_config(
+        "tum",
+        overrides=[
+            {
+                "data": {"max_frames": 150},
+                "loop": {"enabled": True, "descriptor": "gradient", "r_recent": 10},
+                "mapping": {"enabled": False},
+                "run": {"seed": 2, "threads": 1},
+            }
+        ],
+    )
+    texts, loops = [], []
+    for k in range(2):
+        reader = open_sequence(RPY, width=640, height=480)
+        result = run_slam(reader, config, tmp_path / f"run{k}", progress=False)
+        texts.append((tmp_path / f"run{k}" / "trajectory.tum").read_bytes())
+        loops.append(len(result.summary["loops"]))
+    assert loops[0] > 0, "the clip closed no loop: the check would not cover loop closure"
+    assert loops[0] == loops[1]
+    assert texts[0] == texts[1]
