@@ -75,10 +75,12 @@ def test_table_has_one_row_per_sequence_and_system() -> None:
 
 
 def test_process_pool_gives_the_serial_numbers(tiny: Path) -> None:
+    # COLMAP on every other frame: on 3 or 4 images it registered none in 1 of 7 and 6 of 7
+    # renders with +-1 grey level on 2 % of the pixels (another CPU's rounding); on 6, all
     specs = [
         TrialSpec("tiny", str(tiny), "orb-vo", 0, 0, 320, 240),
         TrialSpec(
-            "tiny", str(tiny), "colmap", 0, 0, 320, 240, colmap_stride=4, colmap_features=512
+            "tiny", str(tiny), "colmap", 0, 0, 320, 240, colmap_stride=2, colmap_features=512
         ),
     ]
     serial = run_trials(specs, executor="serial", progress=False)
@@ -87,9 +89,9 @@ def test_process_pool_gives_the_serial_numbers(tiny: Path) -> None:
         assert a["error"] is None and b["error"] is None, (a, b)
         assert (a["system"], a["trial"]) == (b["system"], b["trial"])
         assert a["ate"] == b["ate"] and a["registered"] == b["registered"]
-        assert a["ate"] < 0.1  # sane: the path is about 0.9 m long
+        assert a["ate"] < 0.1  # sane: the path is about 0.9 m long (ORB VO 0.025-0.055 m)
         assert b["peak_memory_mb"] > 0
-    assert serial[0]["frames"] == 12 and serial[1]["images"] == 3
+    assert serial[0]["frames"] == 12 and serial[1]["images"] == 6
 
 
 def test_failed_trial_is_a_record_not_an_exception(tiny: Path) -> None:

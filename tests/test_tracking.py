@@ -13,13 +13,19 @@ from mgslam.data.detect import open_sequence
 from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
-from mgslam.eval.metrics import ate
+from mgslam.eval.metrics import ate, rpe
 from mgslam.eval.trajectory import read_tum
 from mgslam.slam import run_slam
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FRAMES = 30
 TRACKING_ONLY = {"loop": {"enabled": False}, "mapping": {"enabled": False}}
+# Bounds: 21 renders of these frames (as here, and with +-1 grey level on 2 % of the pixels, as
+# another CPU's rounding) gave ATE 0.3-2.5 % of the path on 30 frames, 0.5-4.3 % (batch) and
+# 0.4-3.5 % (iSAM2) on 20; 8 of them a rotation error of 0.05-0.38 degrees per frame pair. On
+# paths this short a straight line at uniform speed scores 1.7-2.6 %, hence the rotation bound:
+# poses with a fixed rotation score 1.4 degrees, shuffled ones 13-19.
+ROTATION_DEG = 0.75  # RPE rotation RMSE, degrees per frame pair
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +73,8 @@ def test_isam2_tracks_the_loop_start(isam2_run, loop_frames: FrameList) -> None:
     )
     result = ate(loop_frames.gt, traj, "sim3", 0.01)
     path = loop_frames.gt.subset(np.arange(FRAMES)).path_length()
-    assert result.rmse < 0.02 * path, (result.rmse, path)
+    rotation = rpe(loop_frames.gt, traj, 1, "sim3", 0.01).rot_deg.rmse
+    assert result.rmse < 0.05 * path and rotation < ROTATION_DEG, (result.rmse, path, rotation)
 
 
 def test_run_folder_contents(isam2_run) -> None:
@@ -93,13 +100,16 @@ def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path
     a = ate(loop_frames.gt, batch.trajectory, "sim3", 0.01).rmse
     b = ate(loop_frames.gt, isam.trajectory, "sim3", 0.01).rmse
     path = loop_frames.gt.subset(np.arange(20)).path_length()
-    assert a < 0.02 * path and b < 0.02 * path
-    # same graph, two solvers: the trajectories agree far better than either matches the truth
+    assert a < 0.08 * path and b < 0.08 * path, (a, b, path)
+    for run in (batch, isam):
+        assert rpe(loop_frames.gt, run.trajectory, 1, "sim3", 0.01).rot_deg.rmse < ROTATION_DEG
+    # each run builds its own graph from its own estimates, so the gap between the trajectories
+    # is no solver check (0.1-2.5 % of the path, up to 1.6 times the larger ATE, in the renders
+    # above); tests/test_backend.py compares the two solvers on one graph
     k = ate(loop_frames.gt, batch.trajectory, "sim3", 0.01).est_aligned
     i = ate(loop_frames.gt, isam.trajectory, "sim3", 0.01).est_aligned
     gap = np.sqrt(np.mean(np.sum((k.positions - i.positions) ** 2, axis=1)))
     print(f"ATE batch {a:.5f} m, isam2 {b:.5f} m, gap {gap:.5f} m")
-    assert gap < 0.5 * max(a, b) + 1e-3 * path
 
 
 def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
