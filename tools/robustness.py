@@ -713,8 +713,10 @@ def judge_tracking(case: str, reader: FrameList, result: Any, crash: str | None)
             f"ATE {worst[0] * 100:.1f} cm over {worst[1]:.2f} m (tracked frames, worst of "
             f"{len(errors)} segment(s)); all frames {every * 100:.1f} cm; lost {_spans(s)}"
         )
-        if worst[0] > 0.1 * max(worst[1], 0.3):
-            problems.append(f"ATE {worst[0]:.3f} m above 10% of the segment")
+        # the five tracking cases of the tests, 11 renders of the room (+-1 grey level on 2 % of
+        # the pixels, as another CPU's rounding): 1.1-9.8 %; shuffled poses score 26-30 %
+        if worst[0] > 0.15 * max(worst[1], 0.3):
+            problems.append(f"ATE {worst[0]:.3f} m above 15% of the segment")
     outcome = "; ".join(problems) if problems else "tracked, all poses finite"
     return Result(f"tracking: {case}", not problems, outcome, figure)
 
