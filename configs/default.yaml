@@ -20,6 +20,7 @@ frontend:
   iterations: 1             # flow/optimization rounds per frame (2: +60 % time, no better)
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
   coarse_patches: 192       # patches aligned frame to frame to locate each new frame (PnP)
+  min_pnp_inliers: 20       # fewer PnP inliers than this and the frame is lost
   sampler: random           # random | render
   border: 8                 # px margin kept free of patch centres
 

@@ -195,6 +195,7 @@ def run_slam(
         else sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records}),
         "segments": tracker.stats.segments,
         "segment_depths": tracker.stats.segment_depths,
+        "relocated_frames": tracker.stats.relocated,
         "interrupted": interrupted,
         "skipped_frames": list(getattr(reader, "skipped", [])),
         "variables": backend.num_variables(),

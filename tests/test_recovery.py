@@ -1,6 +1,7 @@
-"""Runs that must not end early, and reruns that repeat: the regressions of the crashes on real
-footage with loop closure (an iSAM2 IndeterminateSystemException, then a "key already exists"
-from the next update) and of loop closures applied at timing-dependent moments."""
+"""Runs that must not end early or split, and reruns that repeat: the regressions of the crashes
+on real footage with loop closure (an iSAM2 IndeterminateSystemException, then a "key already
+exists" from the next update), of loop closures applied at timing-dependent moments, and of
+frames lost where they could have been relocated."""
 
 from __future__ import annotations
 
@@ -59,6 +60,37 @@ def test_new_segments_continue_at_the_old_scene_depth(tmp_path: Path) -> None:
     for segment in depths[1:]:  # measured: equal to 1e-4 (a median of 96 inverses)
         assert segment["depth"] == pytest.approx(segment["previous_depth"], rel=1e-3)
     assert depths[-1]["depth"] < 2.0 * depths[0]["depth"]  # measured 1.06 (2.9 and 17 before)
+
+
+def test_a_lost_frame_is_relocated_against_older_keyframes(tmp_path: Path) -> None:
+    """The camera jumps back to where it was 12 frames before: the motion model's guess is far
+    off, and the frame is located by aligning older keyframes' patches into it from scratch
+    (without: frames 30-34 lost, 8.4 cm)."""
+    reader = _loop_room([*range(30), *range(18, 34)])
+    summary = run_slam(reader, _config(), tmp_path / "run", progress=False).summary
+    assert summary["relocated_frames"] == [30] and summary["lost_frames"] == []
+    assert summary["segments"] == [0]
+    assert summary["ate"]["ate.rmse"] < 0.04  # measured 0.018 m
+
+
+def test_a_20_frame_blackout_returns_to_the_same_trajectory(tmp_path: Path) -> None:
+    """Blank frames while the camera moves on: the frames after them continue the segment, in
+    its frame and scale (one Sim(3) aligns before and after together)."""
+    from mgslam.eval.metrics import ate
+
+    reader = _loop_room(list(range(70)))
+    for frame in reader.frames[26:46]:
+        frame.image = np.zeros_like(frame.image)
+    result = run_slam(reader, _config(), tmp_path / "run", progress=False)
+    assert result.summary["segments"] == [0] and result.summary["lost_segments"] == [[26, 45]]
+    gt, est = reader.gt, result.trajectory
+    before, after = np.arange(26), np.arange(46, 70)
+    error = {
+        name: ate(gt.subset(part), est.subset(part), "sim3", 0.01).rmse
+        for name, part in (("before", before), ("after", after), ("both", np.r_[before, after]))
+    }
+    assert error["after"] < 2.0 * error["before"]  # measured 1.6 and 1.9 cm
+    assert error["both"] < 0.06  # measured 3.0 cm: the same trajectory
 
 
 def _indeterminate_backend(messages: list[str]) -> tuple[ISAM2Backend, np.ndarray]:

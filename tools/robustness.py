@@ -284,7 +284,7 @@ BAD_INPUT: list[BadInput] = [
     BadInput("run: empty rgb.txt", lambda i: (_run(i, _empty_rgb(i)), "rgb.txt")),
     BadInput(
         "run: unknown --dataset",
-        lambda i: (_run(i, i.tum(), "--dataset", "kitti"), "unknown dataset kind"),
+        lambda i: (_run(i, i.tum(), "--dataset", "nuscenes"), "unknown dataset kind"),
     ),
     BadInput("run: corrupt image", lambda i: _corrupt_first(i, truncate=False)),
     BadInput("run: truncated image", lambda i: _corrupt_first(i, truncate=True)),

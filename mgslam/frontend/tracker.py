@@ -30,7 +30,7 @@ from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.eval.trajectory import Trajectory
-from mgslam.frontend.flow import LKFlow, PatchFlow, to_grey
+from mgslam.frontend.flow import FlowResult, LKFlow, PatchFlow, to_grey
 from mgslam.frontend.patch_graph import EdgeSet, PatchGraph
 from mgslam.frontend.projection import reproject
 from mgslam.frontend.sampler import PatchSampler
@@ -38,7 +38,9 @@ from mgslam.geometry import invert_pose
 
 MIN_CONFIDENCE = 0.05
 MIN_EDGES = 3
-MIN_PNP_INLIERS = 30  # fewer PnP inliers than this and the frame is lost
+RELOCATE_CANDIDATES = 3  # older keyframes a lost frame is aligned to ...
+RELOCATE_STEP = 2  # ... every second one, newest first
+MAX_STEP = 0.5  # scene depths a camera may move in one frame (for each lost frame before it)
 
 
 @dataclass
@@ -95,6 +97,7 @@ class TrackerStats:
     timings: dict[str, float] = field(default_factory=lambda: defaultdict(float))
     lost: list[int] = field(default_factory=list)
     segments: list[int] = field(default_factory=list)  # the first frame of each segment
+    relocated: list[int] = field(default_factory=list)  # frames located by _relocate
     # per segment: its first frame, the median scene depth (map units) it started at and, for a
     # later segment, the depth of the segment it continues (the two agree by construction)
     segment_depths: list[dict[str, float | int | None]] = field(default_factory=list)
@@ -124,6 +127,7 @@ class Tracker:
         # frame-to-frame alignment that locates a new frame: PnP RANSAC rejects its outliers, so
         # it skips the forward-backward check (half the cost)
         self.locate = LKFlow(window=21, levels=3, backward=False)
+        self.relocate_flow = LKFlow(window=21, levels=5)  # from no guess: large motions
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
@@ -150,6 +154,7 @@ class Tracker:
         self._lost_run = 0  # consecutive lost frames
         self._anchor: tuple[int, np.ndarray] | None = None  # (frame, relative) lost frames follow
         self._anchor_depth = 1.0  # median scene depth of the segment that was lost
+        self._scene_inverse_depth = 1.0  # the last median inverse depth (see its method)
 
     # public -----------------------------------------------------------------------------------
     def process(self, frame: Frame) -> None:
@@ -479,8 +484,13 @@ class Tracker:
         good = (coarse.confidence > 0.3) & front & (self.graph.host[live] != prev)
         points = self._world_points(live[good], depth[good])
         pose, inliers = self._pnp(points, coarse.targets[good], predicted)
+        if not self._located(pose, inliers, pose_prev):
+            pose, inliers = self._relocate(grey, frames)
+            coarse = FlowResult(coarse.targets, np.zeros(len(live)))  # no track to start from
+            if self._located(pose, inliers, pose_prev):
+                self.stats.relocated.append(n)
         timings["pose"] += time.perf_counter() - t1
-        if pose is None or inliers < MIN_PNP_INLIERS or not np.all(np.isfinite(pose)):
+        if not self._located(pose, inliers, pose_prev):
             self._anchor = (prev, invert_pose(pose_prev) @ predicted)
             return False
         self._lost_run = 0
@@ -525,6 +535,35 @@ class Tracker:
         self._confirm_keyframes()
         return True
 
+    def _located(self, pose: np.ndarray | None, inliers: int, previous: np.ndarray) -> bool:
+        """Whether PnP located the frame: enough inliers, and a camera that moved less than
+        ``MAX_STEP`` scene depths a frame since the ``previous`` keyframe (PnP on the barely
+        measured depths of a rotation returned a camera 8000 scene units away on fr1/rpy)."""
+        if pose is None or inliers < self.cfg["min_pnp_inliers"] or not np.isfinite(pose).all():
+            return False
+        step = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
+        return step * self._scene_inverse_depth <= MAX_STEP * (1 + self._lost_run)
+
+    def _relocate(self, grey: np.ndarray, frames: list[int]) -> tuple[np.ndarray | None, int]:
+        """Locate a frame the motion model lost against older keyframes of the segment: each
+        keyframe's patches aligned into the frame from where they lie in the keyframe (no motion
+        guess, a deeper pyramid), then PnP RANSAC without a guess; the pose with most inliers.
+        The newest keyframe is left out: its patches have no measured depth yet."""
+        best: tuple[np.ndarray | None, int] = (None, 0)
+        older = [f for f in reversed(frames[:-1]) if f in self.images]
+        for keyframe in older[:: RELOCATE_STEP][:RELOCATE_CANDIDATES]:
+            ids = self.graph.patches_of(keyframe)
+            centres = self.graph.centre[ids]
+            aligned = self.relocate_flow.track(self.images[keyframe], grey, centres, centres)
+            good = aligned.confidence > 0.3
+            if good.sum() < self.cfg["min_pnp_inliers"]:
+                continue
+            points = self._world_points(ids[good], self.backend.depths(ids[good]))
+            pose, inliers = self._pnp(points, aligned.targets[good], None)
+            if pose is not None and inliers > best[1]:
+                best = (pose, inliers)
+        return best
+
     def _lose(self, frame: Frame, grey: np.ndarray) -> None:
         """Frame ``frame`` could not be located: it follows the motion model, out of the graph;
         too many in a row also feed a new initialization."""
@@ -541,10 +580,16 @@ class Tracker:
         )
 
     def _median_inverse_depth(self, frames: list[int]) -> float:
-        """Median inverse depth of the patches of ``frames`` (1 where there is none)."""
+        """Median of the positive inverse depths of the patches of ``frames``; the last such
+        median where none is positive. Under rotation, depths are barely observed and many
+        inverse depths drift through zero (on fr1/rpy a segment's median went negative, and its
+        successor started at depth 1 instead of 26)."""
         ids = np.concatenate([self.graph.patches_of(h) for h in frames] or [[]]).astype(np.int64)
-        inv = float(np.median(self.backend.depths(ids))) if len(ids) else 1.0
-        return inv if np.isfinite(inv) and inv > 0 else 1.0
+        inv = self.backend.depths(ids) if len(ids) else np.zeros(0)
+        inv = inv[np.isfinite(inv) & (inv > 0)]
+        if len(inv):
+            self._scene_inverse_depth = float(np.median(inv))
+        return self._scene_inverse_depth
 
     def _coarse_subset(self, hosts: list[int], prev: int) -> np.ndarray:
         """Patches aligned from the previous frame to locate the new one: all of the previous
