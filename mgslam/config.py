@@ -1,12 +1,17 @@
 """Configuration: YAML files in configs/ merged with user files and command-line overrides.
 
 Every key must exist in ``configs/default.yaml``; values keep the default's type.
+
+The YAML files live in the repository's top-level ``configs/`` folder, which pyproject.toml installs
+as the package ``mgslam.configs`` (a wheel holds them under ``mgslam/configs/``).
 """
 
 from __future__ import annotations
 
 import copy
 from collections.abc import Iterable, Mapping
+from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any
 
@@ -14,8 +19,21 @@ import yaml
 
 from mgslam.errors import MgslamError
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
-PRESETS = ("default", "tum", "euroc", "replica", "scannet", "synthetic")
+
+def _config_dir() -> Traversable:
+    """Where the YAML files are: the ``mgslam.configs`` package data, else the checkout's folder.
+
+    The fallback serves a source checkout on ``sys.path`` and an editable install made before
+    pyproject.toml mapped ``configs/`` onto ``mgslam.configs``: neither can import it.
+    """
+    try:
+        return resources.files("mgslam.configs")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[1] / "configs"
+
+
+CONFIG_DIR = _config_dir()
+PRESETS = ("default", "tum", "euroc", "replica", "scannet", "kitti", "synthetic")
 
 
 class Config(dict):
@@ -32,7 +50,7 @@ class Config(dict):
         return copy.deepcopy(dict(self))
 
 
-def _load_yaml(path: Path) -> dict[str, Any]:
+def _load_yaml(path: Path | Traversable) -> dict[str, Any]:
     if not path.is_file():
         raise MgslamError("no such config file", path)
     try:
