@@ -196,6 +196,7 @@ def run_slam(
         "segments": tracker.stats.segments,
         "segment_depths": tracker.stats.segment_depths,
         "relocated_frames": tracker.stats.relocated,
+        "joins": tracker.stats.joins,
         "interrupted": interrupted,
         "skipped_frames": list(getattr(reader, "skipped", [])),
         "variables": backend.num_variables(),

@@ -98,12 +98,22 @@ class FakeTracker:
         self.optimized = 0
         self.segment_starts = [0]
 
-    def segment_of(self, frame: int) -> int:
-        return sum(start <= frame for start in self.segment_starts) - 1
+        self.joins: list[tuple[int, int]] = []
+        self.removed: list[str] = []
+
+    def map_of(self, frame: int) -> int:
+        segment = sum(start <= frame for start in self.segment_starts) - 1
+        return 0 if any(segment in join for join in self.joins) else segment
+
+    def join_maps(self, frame_a: int, frame_b: int) -> None:
+        self.joins.append((self.map_of(frame_a), self.map_of(frame_b)))
 
     def add_loop_edges(self, host, target, patch_ids, flow_targets, confidences) -> str:
         self.batches.append((host, target, patch_ids, flow_targets, confidences))
         return f"l{host}-{target}"
+
+    def remove_loop_edges(self, name: str) -> None:
+        self.removed.append(name)
 
     def optimize_global(self, iterations: int = 3) -> None:
         self.optimized += 1
@@ -281,8 +291,9 @@ def test_closer_adds_both_directions_for_a_revisit(views, lap, intrinsics) -> No
     assert stats["verified"] == len(closer.loops) and stats["descriptor"] == FALLBACK_DESCRIPTOR
 
 
-def test_closer_leaves_out_loops_between_segments(views, lap, intrinsics) -> None:
-    """Tracking was lost before keyframe 4: the revisit of keyframe 0 joins two segments."""
+def test_closer_joins_segments_with_a_loop_in_both_directions(views, lap, intrinsics) -> None:
+    """Tracking was lost before keyframe 4: the revisit of keyframe 0 joins the two segments;
+    a loop with one direction only cannot place one map onto the other and is taken back."""
     order = [0, 30, 60, 90, 1, 2]
     tracker = FakeTracker()
     tracker.segment_starts = [0, 4]
@@ -291,8 +302,26 @@ def test_closer_leaves_out_loops_between_segments(views, lap, intrinsics) -> Non
     )
     _feed(closer, tracker, [views[i] for i in order], lap[order])
     closer.finish(tracker)
-    assert tracker.batches == [] and closer.loops == [] and tracker.optimized == 0
-    assert closer.stats()["rejected_segments"] >= 1
+    assert tracker.joins == [(1, 0)] and closer.stats()["joins"] == 1
+    assert closer.loops and closer.loops[0]["frames"] == [4, 0] and tracker.removed == []
+
+    tracker = FakeTracker()
+    tracker.segment_starts = [0, 4]
+    original = tracker.add_loop_edges
+
+    def forward_only(host, target, *edges):
+        if host < target:
+            raise ValueError("too few confident edges")
+        return original(host, target, *edges)
+
+    tracker.add_loop_edges = forward_only
+    closer = LoopCloser(
+        _loop_config(r_recent=2, cooldown=0, tau_sim_fallback=0.6), intrinsics, GradientDescriptor()
+    )
+    _feed(closer, tracker, [views[i] for i in order], lap[order])
+    closer.finish(tracker)
+    assert tracker.joins == [] and closer.loops == [] and tracker.optimized == 0
+    assert tracker.removed == ["l4-0"] and closer.stats()["rejected_segments"] >= 1
 
 
 def test_loop_batch_moves_isam2_estimate_towards_truth(scene, intrinsics) -> None:

@@ -93,6 +93,19 @@ def test_a_20_frame_blackout_returns_to_the_same_trajectory(tmp_path: Path) -> N
     assert error["both"] < 0.06  # measured 3.0 cm: the same trajectory
 
 
+@pytest.mark.slow
+def test_a_loop_joins_a_new_segment_to_the_old_map(tmp_path: Path) -> None:
+    """A jump to an unseen part of the room starts a new segment; when the camera comes back to
+    the start, the loop between the segments removes the new one's gauge, and one Sim(3) aligns
+    the whole trajectory (measured 0.41 m over the 260 frames; 1.40 m unjoined)."""
+    reader = _loop_room([*range(40), *range(200, 400), *range(20)])
+    config = _config(loop={"enabled": True, "descriptor": "gradient", "r_recent": 5})
+    summary = run_slam(reader, config, tmp_path / "run", progress=False).summary
+    assert len(summary["segments"]) == 2
+    assert summary["joins"] == [[summary["segments"][1], 0]]
+    assert summary["ate"]["ate.rmse"] < 0.8
+
+
 def _indeterminate_backend(messages: list[str]) -> tuple[ISAM2Backend, np.ndarray]:
     """A backend whose next update has a depth vector no factor constrains."""
     backend = ISAM2Backend(warn=messages.append)

@@ -34,6 +34,7 @@ class Outcome:
     error: str
     recoveries: int
     segments: int
+    unjoined: int  # segments no loop joined to an older one
     loops: int
     ate_m: float | None
 
@@ -74,6 +75,7 @@ def run_once(path: Path, seed: int, work: Path, extra: list[str]) -> Outcome:
         error[:120],
         len(summary.get("solver_recoveries", [])),
         len(summary.get("segments", [])),
+        max(len(summary.get("segments", [])) - len(summary.get("joins", [])) - 1, 0),
         len(summary.get("loops", [])),
         ate.get("ate.rmse"),
     )
@@ -97,6 +99,7 @@ def format_table(outcomes: list[Outcome]) -> str:
             f"| {name} | {len(mine)} | {len(early)}{' (seeds ' + str(early) + ')' if early else ''}"
             f" | {sum(o.recoveries for o in mine)} | "
             f"{min(o.segments for o in mine)}-{max(o.segments for o in mine)} | "
+            f"{sum(o.unjoined for o in mine)} | "
             f"{min(o.loops for o in mine)}-{max(o.loops for o in mine)} | {spread} |"
         )
     return "\n".join(rows)
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         status = "ok" if o.finished else f"ENDED EARLY: {o.error}"
         print(
             f"{o.sequence} seed {o.seed}: {status}; ATE {ate}, {o.loops} loops, "
-            f"{o.segments} segments, {o.recoveries} recoveries"
+            f"{o.segments} segments ({o.unjoined} unjoined), {o.recoveries} recoveries"
         )
     print(format_table(outcomes))
     return 0 if all(o.finished for o in outcomes) else 1

@@ -98,6 +98,7 @@ class TrackerStats:
     lost: list[int] = field(default_factory=list)
     segments: list[int] = field(default_factory=list)  # the first frame of each segment
     relocated: list[int] = field(default_factory=list)  # frames located by _relocate
+    joins: list[list[int]] = field(default_factory=list)  # [first frames] of joined segments
     # per segment: its first frame, the median scene depth (map units) it started at and, for a
     # later segment, the depth of the segment it continues (the two agree by construction)
     segment_depths: list[dict[str, float | int | None]] = field(default_factory=list)
@@ -155,6 +156,7 @@ class Tracker:
         self._anchor: tuple[int, np.ndarray] | None = None  # (frame, relative) lost frames follow
         self._anchor_depth = 1.0  # median scene depth of the segment that was lost
         self._scene_inverse_depth = 1.0  # the last median inverse depth (see its method)
+        self._joined: dict[int, int] = {}  # segment -> the older segment a loop joined it to
 
     # public -----------------------------------------------------------------------------------
     def process(self, frame: Frame) -> None:
@@ -179,6 +181,26 @@ class Tracker:
     def segment_of(self, frame: int) -> int:
         """Which segment (0, 1, ...) tracked graph frame ``frame``."""
         return int(np.searchsorted(self.stats.segments, frame, side="right")) - 1
+
+    def map_of(self, frame: int) -> int:
+        """The map of graph frame ``frame``: the oldest of the segments loops joined to its own."""
+        segment = self.segment_of(frame)
+        while segment in self._joined:
+            segment = self._joined[segment]
+        return segment
+
+    def join_maps(self, frame_a: int, frame_b: int) -> None:
+        """Join the maps of two frames whose loop batches (both directions) were just added: the
+        younger map loses its gauge prior, and the loop holds it to the older one."""
+        a, b = self.map_of(frame_a), self.map_of(frame_b)
+        young, old = max(a, b), min(a, b)
+        self.backend.remove(f"gauge{self.stats.segments[young]}")
+        self._joined[young] = old
+        self.stats.joins.append([self.stats.segments[young], self.stats.segments[old]])
+
+    def remove_loop_edges(self, name: str) -> None:
+        self.backend.remove(name)
+        self.graph.drop_edges(name)
 
     @property
     def segment_frames(self) -> list[int]:

@@ -62,6 +62,9 @@ class LoopProposal:
     reverse_confidences: np.ndarray
 
 
+JOIN_ITERATIONS = 3  # more relinearize-and-solve rounds when a loop joins two maps
+
+
 def _stderr(message: str) -> None:
     print(message, file=sys.stderr)
 
@@ -198,9 +201,7 @@ class LoopCloser:
     def _apply(self, tracker: Tracker, p: LoopProposal) -> None:
         """Add both directions' loop batches and optimize globally; record the correction."""
         new, old = p.new, p.old
-        if tracker.segment_of(new.frame) != tracker.segment_of(old.frame):
-            self.counts["rejected_segments"] += 1  # segments are not joined (see Tracker)
-            return
+        joining = tracker.map_of(new.frame) != tracker.map_of(old.frame)
         before = tracker.backend.pose(new.frame)
         batches = []
         for host, target, ids, targets, conf in (
@@ -211,9 +212,17 @@ class LoopCloser:
                 batches.append(tracker.add_loop_edges(host.frame, target.frame, ids, targets, conf))
             except ValueError:  # too few confident edges in this direction
                 self.counts["directions_dropped"] += 1
+        if joining and len(batches) < 2:  # one direction cannot place a map onto another
+            for name in batches:
+                tracker.remove_loop_edges(name)
+            self.counts["rejected_segments"] += 1
+            return
         if not batches:
             return
-        tracker.optimize_global(self.iterations)
+        if joining:
+            tracker.join_maps(new.frame, old.frame)
+            self.counts["joins"] += 1
+        tracker.optimize_global(self.iterations + (JOIN_ITERATIONS if joining else 0))
         after = tracker.backend.pose(new.frame)
         self.loops.append(
             {
