@@ -82,10 +82,9 @@ def run_once(path: Path, seed: int, work: Path, extra: list[str]) -> Outcome:
 
 
 def format_table(outcomes: list[Outcome]) -> str:
-    rows = [
-        "| sequence | runs | ended early | recoveries | segments | loops | ATE median (min-max) |"
-    ]
-    rows.append("| --- | --- | --- | --- | --- | --- | --- |")
+    columns = ["sequence", "runs", "ended early", "recoveries", "segments", "unjoined", "loops"]
+    rows = ["| " + " | ".join([*columns, "ATE median (min-max)"]) + " |"]
+    rows.append("|" + " --- |" * (len(columns) + 1))
     for name in dict.fromkeys(o.sequence for o in outcomes):
         mine = [o for o in outcomes if o.sequence == name]
         ates = np.array([o.ate_m for o in mine if o.ate_m is not None], dtype=np.float64)
