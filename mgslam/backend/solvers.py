@@ -419,15 +419,15 @@ class ISAM2Backend(GraphBackend):
         values = self._rebuild_point()
         named = named_key(message)
         stages: list[list[int]] = [
-            [],
+            [],  # the rebuild alone
             [named] if named is not None and values.exists(named) else [],
             sorted(set(new_factors.keys()) | set(self._new_values.keys())),
             sorted(values.keys()),
         ]
         anchored: list[int] = []
-        for stage in stages:
+        for number, stage in enumerate(stages):
             fresh = [k for k in stage if k not in anchored]
-            if stage and not fresh:
+            if number and not fresh:  # nothing more to anchor: the same graph failed already
                 continue
             if fresh:
                 self._anchor(fresh, values)
