@@ -192,6 +192,13 @@ def _numeric_stems(paths: Sequence[Path]) -> np.ndarray | None:
     return values if np.all(np.isfinite(values)) else None
 
 
+def image_files(folder: Path) -> list[Path]:
+    """The image files in ``folder``, in frame order (``sort_frames``)."""
+    return sort_frames(
+        [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
+    )
+
+
 def sort_frames(paths: Sequence[Path]) -> list[Path]:
     """Image files in frame order: by value where every stem is a number, else natural order."""
     values = _numeric_stems(paths)
@@ -246,9 +253,7 @@ class ImageFolderReader(ImageListReader):
         if not self.root.is_dir():
             raise MgslamError("no such folder", self.root)
         check_rate(rate)
-        paths = sort_frames(
-            [p for p in self.root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
-        )
+        paths = image_files(self.root)
         if not paths:
             raise MgslamError(f"no frames: no {'/'.join(IMAGE_EXTENSIONS)} images", self.root)
         calib = _need_calib(calib, self.root, "a folder of images")

@@ -18,9 +18,9 @@ from mgslam.data.folder import (
     ImageListReader,
     calib_intrinsics,
     check_rate,
+    image_files,
     image_size,
     load_gt,
-    sort_frames,
 )
 from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory, read_kitti
@@ -198,9 +198,7 @@ class KittiReader(ImageListReader):
             names = ", ".join(f"{n}/" for n, _ in IMAGE_FOLDERS)
             raise MgslamError(f"not a KITTI odometry sequence: no {names} folder{hint}", self.root)
         images, row = found
-        paths = sort_frames(
-            [p for p in images.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
-        )
+        paths = image_files(images)
         if not paths:
             raise MgslamError(f"no frames: no {'/'.join(IMAGE_EXTENSIONS)} images", images)
         self.images = images

@@ -9,13 +9,12 @@ import numpy as np
 from mgslam.camera import Intrinsics
 from mgslam.data.calib import read_matrix
 from mgslam.data.folder import (
-    IMAGE_EXTENSIONS,
     ImageListReader,
     calib_intrinsics,
     check_rate,
+    image_files,
     image_size,
     load_gt,
-    sort_frames,
 )
 from mgslam.errors import MgslamError
 from mgslam.eval.trajectory import Trajectory
@@ -47,9 +46,7 @@ class ScannetReader(ImageListReader):
         color = self.root / "color"
         if not color.is_dir():
             raise MgslamError("not a ScanNet export: no color/ folder", self.root)
-        paths = sort_frames(
-            [p for p in color.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
-        )
+        paths = image_files(color)
         if not paths:
             raise MgslamError("no frames: no images in color/", self.root)
         stamps = np.arange(len(paths), dtype=np.float64) / rate
