@@ -417,7 +417,7 @@ class Tracker:
         self.stats.segment_depths.append(
             {
                 "frame": i0,
-                "depth": 1.0 / float(np.median(self.backend.host_depths(i0))),
+                "depth": 1.0 / float(np.median(inv0)),
                 "previous_depth": self._anchor_depth if gauge != "gauge" else None,
             }
         )
