@@ -13,7 +13,9 @@ frontend:
   optimization_window: 10   # frames whose poses the front-end window optimizes
   removal_window: 22        # DPVO removal window
   patch_lifetime: 13        # frames a patch is connected forward
+  backward_frames: 0        # previous frames each new frame's patches are measured into (DPVO's backward edges)
   keyframe_threshold: 25.0  # px mean flow below which a frame is dropped (DPVO: 15 at 1/4 res)
+  keyframe_rotation_weight: 1.0  # share of the whole flow in that motion, the rest translation-only (DPVO: 0.5)
   motion_damping: 0.5       # damped linear motion model
   init_frames: 8            # frames collected before initialization
   init_min_parallax: 8.0    # px median flow needed to initialize

@@ -31,6 +31,7 @@ from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.eval.trajectory import Trajectory
 from mgslam.frontend.flow import FlowResult, LKFlow, PatchFlow, to_grey
+from mgslam.frontend.homography import homography_guess
 from mgslam.frontend.patch_graph import EdgeSet, PatchGraph
 from mgslam.frontend.projection import reproject
 from mgslam.frontend.sampler import PatchSampler
@@ -38,8 +39,8 @@ from mgslam.geometry import invert_pose
 
 MIN_CONFIDENCE = 0.05
 MIN_EDGES = 3
-RELOCATE_CANDIDATES = 3  # older keyframes a lost frame is aligned to ...
-RELOCATE_STEP = 2  # ... every second one, newest first
+RELOCATE_POOL = 8  # recent keyframes a lost frame may be aligned to ...
+RELOCATE_CANDIDATES = 3  # ... the sharpest of them
 MAX_STEP = 0.5  # scene depths a camera may move in one frame (for each lost frame before it)
 
 
@@ -157,6 +158,7 @@ class Tracker:
         self._anchor_depth = 1.0  # median scene depth of the segment that was lost
         self._scene_inverse_depth = 1.0  # the last median inverse depth (see its method)
         self._joined: dict[int, int] = {}  # segment -> the older segment a loop joined it to
+        self._sharpness_of: dict[int, float] = {}  # frame -> image sharpness (relocalization)
 
     # public -----------------------------------------------------------------------------------
     def process(self, frame: Frame) -> None:
@@ -427,7 +429,7 @@ class Tracker:
         distance = make_distance_factor(X(i0), X(i1), scale, self.scale_prior_sigma * scale)
         self.backend.set_batch(gauge, BatchKind.PRIOR, [prior, distance])
         guesses = self._init_tracks[-1][sel]
-        self._measure_edges(i1, [(i0, ids0, guesses)])
+        self._measure_edges([(i0, i1, ids0, guesses)])
         self._add_frame_patches(last_frame, i1)
         self.backend.update(extra_iterations=2)
         self.initialized, self.relocalizing = True, False
@@ -507,7 +509,11 @@ class Tracker:
         points = self._world_points(live[good], depth[good])
         pose, inliers = self._pnp(points, coarse.targets[good], predicted)
         if not self._located(pose, inliers, pose_prev):
-            pose, inliers = self._relocate(grey, frames)
+            pose, inliers, live, coarse = self._retrack(grey, hosts, prev)
+            if self._located(pose, inliers, pose_prev):
+                self.stats.relocated.append(n)
+        if not self._located(pose, inliers, pose_prev):
+            pose, inliers = self._relocate(grey, frames, predicted)
             coarse = FlowResult(coarse.targets, np.zeros(len(live)))  # no track to start from
             if self._located(pose, inliers, pose_prev):
                 self.stats.relocated.append(n)
@@ -536,12 +542,15 @@ class Tracker:
         for h in hosts:
             sel = keep & (owner == h)
             if sel.sum() >= MIN_EDGES:
-                requests.append((h, ids[sel], guesses[sel]))
-        self._measure_edges(n, requests)
+                requests.append((h, n, ids[sel], guesses[sel]))
+        self._measure_edges(requests)
         timings["flow"] += time.perf_counter() - t2
         if self.on_flow_done is not None:
             self.on_flow_done()
         self._add_frame_patches(frame, n)
+        t2 = time.perf_counter()
+        self._measure_edges(self._backward_requests(n))
+        timings["flow"] += time.perf_counter() - t2
         t3 = time.perf_counter()
         self.backend.update()
         timings["backend"] += time.perf_counter() - t3
@@ -566,25 +575,58 @@ class Tracker:
         step = float(np.linalg.norm(pose[:3, 3] - previous[:3, 3]))
         return step * self._scene_inverse_depth <= MAX_STEP * (1 + self._lost_run)
 
-    def _relocate(self, grey: np.ndarray, frames: list[int]) -> tuple[np.ndarray | None, int]:
-        """Locate a frame the motion model lost against older keyframes of the segment: each
-        keyframe's patches aligned into the frame from where they lie in the keyframe (no motion
-        guess, a deeper pyramid), then PnP RANSAC without a guess; the pose with most inliers.
-        The newest keyframe is left out: its patches have no measured depth yet."""
+    def _retrack(
+        self, grey: np.ndarray, hosts: list[int], prev: int
+    ) -> tuple[np.ndarray | None, int, np.ndarray, FlowResult]:
+        """Locate a frame after a turn beyond the motion model: every live patch with a measured
+        position in the previous frame, aligned from where an ORB homography between the two
+        frames puts it, then PnP RANSAC without a guess. Also the patches and their tracks."""
+        ids = np.concatenate([self.graph.patches_of(h) for h in hosts if h != prev] or [[]])
+        ids = ids[self._last_flow.find(ids.astype(np.int64))[0]].astype(np.int64)
+        positions = self._last_flow.find(ids)[1]
+        start = homography_guess(self.images[prev], grey, positions)
+        aligned = self.relocate_flow.track(self.images[prev], grey, positions, start)
+        good = aligned.confidence > 0.3
+        points = self._world_points(ids[good], self.backend.depths(ids[good]))
+        pose, inliers = self._pnp(points, aligned.targets[good], None)
+        return pose, inliers, ids, aligned
+
+    def _relocate(
+        self, grey: np.ndarray, frames: list[int], predicted: np.ndarray
+    ) -> tuple[np.ndarray | None, int]:
+        """Locate a frame the motion model lost against older keyframes of the segment: the
+        sharpest of the last ``RELOCATE_POOL`` (motion blur, the usual cause of a loss, spoils
+        the keyframes just before it). Each keyframe's patches are aligned into the frame twice,
+        from their reprojection at the ``predicted`` pose and from where an ORB homography puts
+        them, then PnP RANSAC without a guess; the pose with most inliers. The newest keyframe is
+        left out: its patches have no measured depth yet."""
         best: tuple[np.ndarray | None, int] = (None, 0)
-        older = [f for f in reversed(frames[:-1]) if f in self.images]
-        for keyframe in older[:: RELOCATE_STEP][:RELOCATE_CANDIDATES]:
+        older = [f for f in reversed(frames[:-1]) if f in self.images][:RELOCATE_POOL]
+        older.sort(key=self._sharpness, reverse=True)
+        for keyframe in older[:RELOCATE_CANDIDATES]:
             ids = self.graph.patches_of(keyframe)
             centres = self.graph.centre[ids]
-            aligned = self.relocate_flow.track(self.images[keyframe], grey, centres, centres)
-            good = aligned.confidence > 0.3
-            if good.sum() < self.cfg["min_pnp_inliers"]:
-                continue
-            points = self._world_points(ids[good], self.backend.depths(ids[good]))
-            pose, inliers = self._pnp(points, aligned.targets[good], None)
-            if pose is not None and inliers > best[1]:
-                best = (pose, inliers)
+            depth = self.backend.depths(ids)
+            reprojected, front = self._reproject(ids, depth, predicted)
+            starts = [np.where(front[:, None], reprojected, centres)]
+            starts.append(homography_guess(self.images[keyframe], grey, centres))
+            for start in starts:
+                aligned = self.relocate_flow.track(self.images[keyframe], grey, centres, start)
+                good = aligned.confidence > 0.3
+                if good.sum() < self.cfg["min_pnp_inliers"]:
+                    continue
+                points = self._world_points(ids[good], depth[good])
+                pose, inliers = self._pnp(points, aligned.targets[good], None)
+                if pose is not None and inliers > best[1]:
+                    best = (pose, inliers)
         return best
+
+    def _sharpness(self, frame: int) -> float:
+        """Variance of the Laplacian of the frame's image at half resolution (cached)."""
+        if frame not in self._sharpness_of:
+            small = cv2.pyrDown(self.images[frame])
+            self._sharpness_of[frame] = float(cv2.Laplacian(small, cv2.CV_32F).var())
+        return self._sharpness_of[frame]
 
     def _lose(self, frame: Frame, grey: np.ndarray) -> None:
         """Frame ``frame`` could not be located: it follows the motion model, out of the graph;
@@ -644,29 +686,28 @@ class Tracker:
         prior = gtsam.PriorFactorVector(D(frame), np.asarray(values, dtype=np.float64), noise)
         self.backend.set_batch(f"p{frame}", BatchKind.PRIOR, [prior], {"frame": frame})
 
-    def _measure_edges(
-        self, target: int, requests: list[tuple[int, np.ndarray, np.ndarray]]
-    ) -> None:
-        """Run the patch flow once on the edges of every (host, patch ids, guesses) request into
-        ``target`` and (re)place their batches."""
+    def _measure_edges(self, requests: list[tuple[int, int, np.ndarray, np.ndarray]]) -> None:
+        """Run the patch flow once on the edges of every (host, target, patch ids, guesses)
+        request and (re)place their batches."""
         if not requests:
             return
-        ids = np.concatenate([r[1] for r in requests])
+        ids = np.concatenate([r[2] for r in requests])
         result = self.flow.predict(
             self.images,
-            np.concatenate([np.full(len(r[1]), r[0]) for r in requests]),
-            np.full(len(ids), target),
+            np.concatenate([np.full(len(r[2]), r[0]) for r in requests]),
+            np.concatenate([np.full(len(r[2]), r[1]) for r in requests]),
             self.graph.centre[ids],
-            np.concatenate([r[2] for r in requests]),
+            np.concatenate([r[3] for r in requests]),
         )
         t = time.perf_counter()
-        start, placed, measured = 0, [], []
-        for host, host_ids, guesses in requests:
+        start, placed, newest = 0, defaultdict(list), []
+        for host, target, host_ids, guesses in requests:
             part = slice(start, start + len(host_ids))
             start = part.stop
             flow, confidence = result.targets[part], result.confidence[part]
             keep = confidence > MIN_CONFIDENCE
-            measured.append((host_ids[keep], flow[keep]))
+            if target == self.graph.frames[-1] and host != target:
+                newest.append((host_ids[keep], flow[keep]))
             name = f"e{host}-{target}"
             if keep.sum() < MIN_EDGES:
                 if name in self.backend.registry:
@@ -679,14 +720,33 @@ class Tracker:
             )
             self.graph.put_edges(edges)
             self._window_edges[name] = None
-            placed.append(
+            placed[target].append(
                 (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
             )
-        if target == self.graph.frames[-1]:  # positions in the newest frame start the next one
-            patch_ids, positions = zip(*measured, strict=True)
+        if newest:  # positions in the newest frame start the next one
+            patch_ids, positions = zip(*newest, strict=True)
             self._last_flow.update(np.concatenate(patch_ids), np.concatenate(positions))
-        self.backend.set_edges(BatchKind.WINDOW, target, placed)
+        for target, batches in placed.items():
+            self.backend.set_edges(BatchKind.WINDOW, target, batches)
         self.stats.timings["factors"] += time.perf_counter() - t
+
+    def _backward_requests(self, n: int) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """DPVO's backward edges: the new patches of frame ``n`` into the previous
+        ``backward_frames`` frames of the window, starting at their reprojection."""
+        count = min(self.cfg["backward_frames"], self.cfg["optimization_window"] - 1)
+        if count <= 0:
+            return []
+        ids = self.graph.patches_of(n)
+        depth = self.backend.depths(ids)
+        requests = []
+        for target in self.segment_frames[-count - 1 : -1]:
+            if target not in self.images:
+                continue
+            guesses, valid = self._reproject(ids, depth, self.backend.pose(target))
+            keep = valid & self._inside(guesses)
+            if keep.sum() >= MIN_EDGES:
+                requests.append((n, target, ids[keep], guesses[keep]))
+        return requests
 
     def _repredict(self, n: int, threshold: float = 1.5) -> bool:
         """Re-measure the newest frame's edge sets whose reprojection moved; True if any did."""
@@ -700,9 +760,9 @@ class Tracker:
                 guesses = np.where(
                     (valid & self._inside(reproj))[:, None], reproj, edge_set.guesses
                 )
-                requests.append((edge_set.host, ids, guesses))
+                requests.append((edge_set.host, n, ids, guesses))
         t = time.perf_counter()
-        self._measure_edges(n, requests)
+        self._measure_edges(requests)
         self.stats.timings["flow"] += time.perf_counter() - t
         return bool(requests)
 
@@ -722,6 +782,7 @@ class Tracker:
             self.backend.remove(edge_set.name)
             self._window_edges.pop(edge_set.name, None)
         self.images.pop(k, None)
+        self._sharpness_of.pop(k, None)
         self._rgb.pop(k, None)
         anchor = gtsam.PriorFactorPose3(
             X(k), gtsam.Pose3(self.backend.pose(k)), gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
@@ -735,14 +796,29 @@ class Tracker:
                 record.reference, record.relative = i, relative @ record.relative
 
     def _motion(self, a: int, b: int) -> float:
-        """Mean pixel motion of frame ``a``'s patches reprojected into frame ``b``."""
+        """Mean pixel motion of frame ``a``'s patches reprojected into frame ``b``, DPVO's blend
+        of the whole motion and the motion of the translation alone (``keyframe_rotation_weight``
+        the share of the whole: a rotation adds no parallax, so it counts less)."""
         ids = self.graph.patches_of(a)
         if len(ids) == 0:
             return np.inf
-        reproj, valid = self._reproject(ids, self.backend.depths(ids), self.backend.pose(b))
+        depth, pose_a, pose_b = self.backend.depths(ids), self.backend.pose(a), self.backend.pose(b)
+        full, valid = self._reproject(ids, depth, pose_b)
+        # b's camera turned back to a's orientation, at the same relative translation
+        turned = pose_b.copy()
+        turned[:3, :3] = pose_a[:3, :3]
+        turned[:3, 3] = pose_a[:3, 3] - pose_a[:3, :3] @ pose_b[:3, :3].T @ (
+            pose_a[:3, 3] - pose_b[:3, 3]
+        )
+        shifted, valid_t = self._reproject(ids, depth, turned)
+        valid &= valid_t
         if not valid.any():
             return np.inf
-        return float(np.mean(np.linalg.norm(reproj[valid] - self.graph.centre[ids][valid], axis=1)))
+        centres = self.graph.centre[ids][valid]
+        weight = self.cfg["keyframe_rotation_weight"]
+        whole = np.linalg.norm(full[valid] - centres, axis=1)
+        translation = np.linalg.norm(shifted[valid] - centres, axis=1)
+        return float(np.mean(weight * whole + (1 - weight) * translation))
 
     def _freeze_old_batches(self) -> None:
         window = set(self.graph.frames[-self.cfg["optimization_window"] :])
@@ -753,6 +829,7 @@ class Tracker:
         keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1 :])
         for frame in [f for f in self.images if f not in keep]:
             del self.images[frame]
+            self._sharpness_of.pop(frame, None)
 
     # helpers ----------------------------------------------------------------------------------
     def _pair_edges(self, ids: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> PairEdges:
