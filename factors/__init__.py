@@ -1,7 +1,7 @@
 """Custom GTSAM factors: weighted patch reprojection factors and ISAM2 factor batches."""
 
-from factors.batches import BatchKind, BatchRegistry, FactorBatch
-from factors.reprojection import (
+from mgslam.factors.batches import BatchKind, BatchRegistry, FactorBatch
+from mgslam.factors.reprojection import (
     MIN_DEPTH_RATIO,
     PairEdges,
     bearings,

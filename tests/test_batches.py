@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import BatchKind, BatchRegistry, FactorBatch
+from mgslam.factors import BatchKind, BatchRegistry, FactorBatch
 
 X = gtsam.symbol_shorthand.X
 NOISE = gtsam.noiseModel.Isotropic.Sigma(3, 0.1)

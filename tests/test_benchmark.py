@@ -114,12 +114,17 @@ def test_sequences_are_cut_and_cached(tmp_path: Path) -> None:
         prepare_sequences([SequenceSpec("x", str(tmp_path / "none.txt"), 10)], tmp_path, 64, 48)
 
 
-def test_default_sequences_name_the_shared_trajectories() -> None:
-    names = [s.name for s in default_sequences()]
+def test_default_sequences_name_the_shared_trajectories(monkeypatch: pytest.MonkeyPatch) -> None:
+    names = [s.name for s in default_sequences(SHARED)]
     assert names == ["loop-room", "tum-fr1-xyz", "euroc-v1_01", "long-loop"]
+    monkeypatch.setenv("MGSLAM_DATA", str(SHARED))
+    assert default_sequences() == default_sequences(SHARED)
+    monkeypatch.delenv("MGSLAM_DATA")
+    with pytest.raises(MgslamError, match=r"MGSLAM_DATA"):
+        default_sequences()
     if not SHARED.is_dir():
         pytest.skip(f"reference data folder {SHARED} is absent")
-    for spec in default_sequences():
+    for spec in default_sequences(SHARED):
         if spec.path not in ("loop", "line"):
             assert Path(spec.path).is_file(), spec.path
 

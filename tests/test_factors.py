@@ -6,7 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors import (
+from mgslam.camera import Intrinsics
+from mgslam.factors import (
     PairEdges,
     bearings,
     huber_weights,
@@ -14,7 +15,6 @@ from factors import (
     pair_quadratics,
     reprojection_residuals,
 )
-from mgslam.camera import Intrinsics
 
 CALIB = (320.0, 300.0, 320.0, 240.0)
 X = gtsam.symbol_shorthand.X

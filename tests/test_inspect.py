@@ -71,7 +71,7 @@ def with_loop(snap: GraphSnapshot, noise: float = 0.7) -> GraphSnapshot:
     host, target = int(snap.frames[-1]), int(snap.frames[0])
     prow = np.nonzero(snap.patch_host == host)[0][:12]
     poses = {int(f): p for f, p in zip(snap.frames, snap.poses, strict=True)}
-    from factors.reprojection import reprojection_residuals
+    from mgslam.factors.reprojection import reprojection_residuals
 
     zero = np.zeros((len(prow), 2))
     res, *_, ok = reprojection_residuals(

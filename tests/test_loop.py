@@ -9,11 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from factors.batches import BatchKind
 from mgslam.cli.main import main as cli_main
 from mgslam.config import load_config
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
+from mgslam.factors.batches import BatchKind
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.patch_graph import PatchGraph
 from mgslam.frontend.sampler import make_sampler

@@ -1,4 +1,4 @@
-"""A non-editable install ships configs/ as mgslam.configs and loads its defaults and presets."""
+"""A non-editable install ships configs/ and factors/ as mgslam.configs and mgslam.factors."""
 
 from __future__ import annotations
 
@@ -27,12 +27,16 @@ def _setuptools() -> dict:
     return tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
 
 
+# top-level folders of the checkout and the package each is installed as
+TOP_FOLDERS = {"mgslam": "mgslam", "configs": "mgslam.configs", "factors": "mgslam.factors"}
+
+
 def _package_dirs() -> list[str]:
-    """Every package folder (one with an ``__init__.py``) under mgslam/ and factors/, dotted."""
+    """Every package folder (one with an ``__init__.py``) of TOP_FOLDERS, as installed, dotted."""
     names = []
-    for top in ("mgslam", "factors"):
+    for top, package in TOP_FOLDERS.items():
         for init in (ROOT / top).rglob("__init__.py"):
-            names.append(".".join(init.parent.relative_to(ROOT).parts))
+            names.append(".".join((package, *init.parent.relative_to(ROOT / top).parts)))
     return sorted(names)
 
 
@@ -67,17 +71,18 @@ def _install_layout(dest: Path) -> Path:
     return dest
 
 
-def test_pyproject_maps_configs_into_the_package() -> None:
+def test_pyproject_maps_configs_and_factors_into_the_package() -> None:
     cfg = _setuptools()
-    assert cfg["package-dir"]["mgslam.configs"] == "configs"
-    assert "mgslam.configs" in cfg["packages"]
+    for top, package in TOP_FOLDERS.items():
+        if top != "mgslam":
+            assert cfg["package-dir"][package] == top
+    assert "factors" not in cfg["packages"], "no generic top-level package name"
     assert (REPO_CONFIGS / "__init__.py").is_file(), "configs/ must be a regular package"
     patterns = cfg["package-data"]["mgslam.configs"]
     for name in YAML_NAMES:
         assert any(fnmatch.fnmatch(name, p) for p in patterns), f"{name} is not package data"
     # package-dir rules out packages.find, so the list must keep up with new package folders
-    listed = sorted(set(cfg["packages"]) - {"mgslam.configs"})
-    assert listed == _package_dirs(), "pyproject [tool.setuptools] packages is out of date"
+    assert sorted(cfg["packages"]) == _package_dirs(), "pyproject packages list is out of date"
 
 
 def test_every_preset_is_reachable_through_config_dir() -> None:
@@ -103,9 +108,10 @@ def test_load_config_every_preset(preset: str) -> None:
 def _load_all_presets(site: Path, cwd: Path) -> dict:
     """Load every preset in a fresh interpreter that imports mgslam from ``site`` only."""
     code = (
-        "import json, mgslam.config as c\n"
+        "import json, mgslam.config as c, mgslam.factors as f\n"
         "from importlib import resources\n"
-        "print(json.dumps({'module': c.__file__, 'config_dir': str(c.CONFIG_DIR),\n"
+        "print(json.dumps({'module': c.__file__, 'factors': f.__file__,\n"
+        "    'config_dir': str(c.CONFIG_DIR),\n"
         "    'resource': str(resources.files('mgslam.configs')),\n"
         "    'data': {p: c.load_config(p).to_dict()['data'] for p in c.PRESETS}}))\n"
     )
@@ -123,6 +129,7 @@ def test_installed_layout_loads_defaults_and_presets(tmp_path: Path) -> None:
     assert not (site / "configs").exists()
     got = _load_all_presets(site, tmp_path)
     assert Path(got["module"]).is_relative_to(site)
+    assert got["factors"] == str(site / "mgslam" / "factors" / "__init__.py")
     assert got["config_dir"] == got["resource"] == str(site / "mgslam" / "configs")
     assert got["data"] == {p: load_config(p).to_dict()["data"] for p in PRESETS}
 
@@ -154,7 +161,25 @@ def test_wheel_holds_the_configs(tmp_path: Path) -> None:
         zf.extractall(site)
     for name in YAML_NAMES:
         assert f"mgslam/configs/{name}" in names
-    assert not any(n.startswith("configs/") for n in names)
+    for file in (ROOT / "factors").glob("*.py"):
+        assert f"mgslam/factors/{file.name}" in names
+    assert not any(n.startswith(("configs/", "factors/")) for n in names)
     got = _load_all_presets(site, tmp_path)
     assert got["config_dir"] == str(site / "mgslam" / "configs")
+    assert got["factors"] == str(site / "mgslam" / "factors" / "__init__.py")
     assert got["data"] == {p: load_config(p).to_dict()["data"] for p in PRESETS}
+    # the unpacked wheel alone runs the main job, from a folder outside the checkout
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    run = [sys.executable, "-m", "mgslam", "run", "--max-frames", "20", "--no-map", "--no-loop"]
+    out = subprocess.run(
+        [*run, "--quiet", "--out", str(work / "run")],
+        cwd=work,
+        env={**os.environ, "PYTHONPATH": str(site)},
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    summary = json.loads((work / "run" / "summary.json").read_text())
+    assert summary["frames"] == 20

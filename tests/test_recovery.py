@@ -11,13 +11,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from factors.batches import BatchKind
 from mgslam.backend import solvers
 from mgslam.backend.solvers import D, ISAM2Backend, X
 from mgslam.config import load_config
 from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.eval.trajectory import Trajectory, read_tum
+from mgslam.factors.batches import BatchKind
 from mgslam.slam import run_slam
 
 SIZE = (160, 120)

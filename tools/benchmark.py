@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from typing import Any
 from mgslam.config import parse_override
 from mgslam.errors import MgslamError
 from mgslam.eval.benchmark import (
+    DATA_ENV,
     SYSTEMS,
     BenchConfig,
     default_sequences,
@@ -47,6 +49,12 @@ def _positive(text: str) -> int:
     return value
 
 
+def _default_data() -> Path:
+    """$MGSLAM_DATA, else the checkout's sibling ``shared/data`` folder."""
+    env = os.environ.get(DATA_ENV, "")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="smoke run: 60 frames, 320x240, 1 trial")
@@ -60,7 +68,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--cache", type=Path, default=Path("~/.cache/mgslam/bench"), help="rendered sequences"
     )
-    p.add_argument("--shared", type=Path, help="reference data folder (default ../shared/data)")
+    p.add_argument(
+        "--shared",
+        type=Path,
+        default=_default_data(),
+        help="reference data folder (default: $MGSLAM_DATA, else ../shared/data)",
+    )
     p.add_argument("--ray", metavar="ADDRESS", help="run the trials on this Ray cluster")
     p.add_argument("--colmap-stride", type=_positive, default=5, help="without our keyframes")
     p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (trial i: seed + i)")

@@ -70,9 +70,9 @@ from typing import TYPE_CHECKING, Any
 import gtsam
 import numpy as np
 
-from factors.batches import BatchKind
 from mgslam.backend.solvers import D, ISAM2Backend, X, key_symbol
 from mgslam.errors import MgslamError
+from mgslam.factors.batches import BatchKind
 
 if TYPE_CHECKING:
     from mgslam.backend.solvers import GraphBackend

@@ -17,9 +17,14 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from factors.batches import BatchKind, BatchRegistry
-from factors.reprojection import PairEdges, make_pair_factor, pair_quadratics, relative_motion
 from mgslam.errors import MgslamError
+from mgslam.factors.batches import BatchKind, BatchRegistry
+from mgslam.factors.reprojection import (
+    PairEdges,
+    make_pair_factor,
+    pair_quadratics,
+    relative_motion,
+)
 
 
 def X(i: int) -> int:  # noqa: N802 - GTSAM's symbol naming

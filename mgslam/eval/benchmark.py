@@ -33,6 +33,7 @@ __all__ = [
     "BenchConfig",
     "SequenceSpec",
     "TrialSpec",
+    "data_root",
     "default_sequences",
     "format_table",
     "prepare_sequences",
@@ -43,7 +44,7 @@ __all__ = [
 ]
 
 SYSTEMS = ("ours", "ours-noloop", "orb-vo", "colmap")
-SHARED_DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
+DATA_ENV = "MGSLAM_DATA"  # the reference data folder (trajectories/tum, trajectories/euroc, ...)
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 LAP_FRAMES = 400  # frames per lap of the loop path (the built-in sequence's density)
 
@@ -63,9 +64,24 @@ class SequenceSpec:
     laps: int = 1
 
 
-def default_sequences(shared: Path | None = None) -> list[SequenceSpec]:
-    """The loop room, TUM fr1/xyz motion, EuRoC V1_01 motion and a three-lap loop."""
-    data = SHARED_DATA if shared is None else Path(shared)
+def data_root(data: str | Path | None = None) -> Path:
+    """The reference data folder: ``data`` where given, else ``$MGSLAM_DATA``."""
+    if data is not None:
+        return Path(data).expanduser()
+    env = os.environ.get(DATA_ENV, "")
+    if not env:
+        raise MgslamError(
+            f"the reference data folder is unknown: pass it (--shared DIR) or set ${DATA_ENV}"
+        )
+    return Path(env).expanduser()
+
+
+def default_sequences(shared: str | Path | None = None) -> list[SequenceSpec]:
+    """The loop room, TUM fr1/xyz motion, EuRoC V1_01 motion and a three-lap loop.
+
+    The two recorded motions are read from ``shared`` (default ``$MGSLAM_DATA``, see data_root).
+    """
+    data = data_root(shared)
     return [
         SequenceSpec("loop-room", "loop", LAP_FRAMES),
         SequenceSpec(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from factors.reprojection import bearings
+from mgslam.factors.reprojection import bearings
 
 
 def reproject(

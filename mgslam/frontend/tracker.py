@@ -23,13 +23,13 @@ import cv2
 import gtsam
 import numpy as np
 
-from factors.batches import BatchKind
-from factors.gauge import make_distance_factor
-from factors.reprojection import PairEdges, bearings
 from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.eval.trajectory import Trajectory
+from mgslam.factors.batches import BatchKind
+from mgslam.factors.gauge import make_distance_factor
+from mgslam.factors.reprojection import PairEdges, bearings
 from mgslam.frontend.flow import FlowResult, LKFlow, PatchFlow, to_grey
 from mgslam.frontend.patch_graph import EdgeSet, PatchGraph
 from mgslam.frontend.projection import reproject

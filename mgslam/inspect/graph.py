@@ -9,10 +9,10 @@ import cv2
 import gtsam
 import numpy as np
 
-from factors.reprojection import bearings
 from mgslam.backend.snapshot import KIND_NAMES, load_snapshot
 from mgslam.backend.solvers import D, X
 from mgslam.errors import MgslamError
+from mgslam.factors.reprojection import bearings
 
 SNAPSHOT_NAME = "graph.npz"
 BATCH_KINDS = ("window", "frozen", "loop", "prior")

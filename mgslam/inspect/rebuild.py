@@ -13,14 +13,14 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from factors.gauge import make_distance_factor
-from factors.reprojection import (
+from mgslam.backend.solvers import D, X
+from mgslam.factors.gauge import make_distance_factor
+from mgslam.factors.reprojection import (
     PairEdges,
     huber_weights,
     make_pair_factor,
     reprojection_residuals,
 )
-from mgslam.backend.solvers import D, X
 from mgslam.inspect.graph import GraphSnapshot
 
 

@@ -11,9 +11,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from factors.batches import BatchKind
-from factors.reprojection import bearings
 from mgslam.errors import MgslamError
+from mgslam.factors.batches import BatchKind
+from mgslam.factors.reprojection import bearings
 
 if TYPE_CHECKING:
     from mgslam.frontend.tracker import Keyframe, Tracker
