@@ -7,7 +7,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,14 +19,13 @@ from mgslam.atomic import write_json
 from mgslam.backend.snapshot import save_snapshot
 from mgslam.backend.solvers import make_backend
 from mgslam.config import Config
-from mgslam.data.base import SequenceReader
-from mgslam.data.frame import Frame
+from mgslam.data.base import SequenceReader, select_frames
 from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, write_tum
 from mgslam.frontend.flow import make_flow
-from mgslam.frontend.sampler import make_sampler
 from mgslam.frontend.tracker import KeyframeListener, Tracker
+from mgslam.pipeline import make_sampler
+from mgslam.trajectory import Trajectory, write_tum
 
 CHECKPOINT_FRAMES = 100  # the trajectory so far is rewritten every this many frames
 
@@ -39,18 +38,6 @@ class RunResult:
     trajectory: Trajectory
     keyframes: Trajectory
     summary: dict[str, Any]
-
-
-def select_frames(frames: Iterable[Frame], stride: int, max_frames: int) -> Iterator[Frame]:
-    """Every ``stride``-th frame, at most ``max_frames`` of them (0: all)."""
-    count = 0
-    for position, frame in enumerate(frames):
-        if position % max(stride, 1):
-            continue
-        if max_frames and count >= max_frames:
-            return
-        count += 1
-        yield frame
 
 
 def peak_memory_mb() -> float:

@@ -20,7 +20,7 @@ import numpy as np
 
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 __all__ = ["camera_path", "frames", "intrinsics", "render"]
 

@@ -9,9 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mgslam.data.synthetic import camera_path, render_sequence, sequence_complete
-from mgslam.errors import MgslamError
-from mgslam.eval.benchmark import (
+from mgslam.bench.benchmark import (
     SequenceSpec,
     TrialSpec,
     default_sequences,
@@ -20,7 +18,9 @@ from mgslam.eval.benchmark import (
     run_trials,
     summarize,
 )
-from mgslam.eval.trajectory import write_tum
+from mgslam.data.synthetic import camera_path, render_sequence, sequence_complete
+from mgslam.errors import MgslamError
+from mgslam.trajectory import write_tum
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

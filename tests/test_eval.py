@@ -16,8 +16,8 @@ from mgslam.eval.align import align, umeyama
 from mgslam.eval.associate import associate, nearest_stamps
 from mgslam.eval.metrics import ate, evaluate, evaluate_files, format_figures, rpe
 from mgslam.eval.plot import plot_trajectories, top_view_axes
-from mgslam.eval.trajectory import Trajectory, read_trajectory
 from mgslam.geometry import make_pose, rot_to_quat
+from mgslam.trajectory import Trajectory, read_trajectory
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_data = pytest.mark.skipif(
@@ -269,7 +269,7 @@ def test_plot_writes_a_png_atomically(tmp_path: Path) -> None:
 
 
 def test_evaluate_files_writes_json_and_plot(tmp_path: Path) -> None:
-    from mgslam.eval.trajectory import write_tum
+    from mgslam.trajectory import write_tum
 
     rng = np.random.default_rng(9)
     gt = random_trajectory(rng, 40)

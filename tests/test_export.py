@@ -12,9 +12,9 @@ import pytest
 from test_inspect import synthetic_run
 
 from mgslam.cli.main import main
-from mgslam.eval.trajectory import read_euroc_csv, read_kitti, read_tum
 from mgslam.geometry import invert_pose
 from mgslam.inspect.graph import GraphSnapshot
+from mgslam.trajectory import read_euroc_csv, read_kitti, read_tum
 
 
 @pytest.fixture(scope="module")

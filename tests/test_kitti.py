@@ -13,8 +13,8 @@ from mgslam.config import load_config
 from mgslam.data.detect import DATASET_KINDS, detect_kind, open_sequence, preset_for
 from mgslam.data.kitti import KittiReader, fitted_size, read_projection
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, write_kitti, write_tum
 from mgslam.geometry import make_pose, quat_to_rot
+from mgslam.trajectory import Trajectory, write_kitti, write_tum
 
 REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
 RAW_W, RAW_H = 124, 38  # KITTI's aspect ratio (1241x376), small

@@ -16,7 +16,6 @@ from mgslam.errors import MgslamError
 from mgslam.factors.batches import BatchKind
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.patch_graph import PatchGraph
-from mgslam.frontend.sampler import make_sampler
 from mgslam.frontend.tracker import Keyframe
 from mgslam.loop.closer import LoopCloser
 from mgslam.loop.detection import LoopVerifier, find_candidates
@@ -29,6 +28,7 @@ from mgslam.loop.embedding import (
 )
 from mgslam.loop.index import INDEX_NAME, KeyframeIndex
 from mgslam.loop.query import query
+from mgslam.pipeline import make_sampler
 
 TINY_MODEL = "mgslam-test-tiny"
 TINY_CONFIG = {

@@ -26,7 +26,7 @@ INTR = Intrinsics(60.0, 60.0, 39.5, 29.5, 80, 60)
 def sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny synthetic TUM sequence (80x60): the first 8 frames of the 400-frame loop."""
     from mgslam.data.synthetic import camera_path, render_sequence
-    from mgslam.eval.trajectory import write_tum
+    from mgslam.trajectory import write_tum
 
     base = tmp_path_factory.mktemp("seq")
     write_tum(base / "start.tum", camera_path("loop", 400).subset(np.arange(8)))
@@ -233,7 +233,7 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(sequence: Path
 
 def test_render_and_eval_map_commands(sequence: Path, tmp_path: Path) -> None:
     from mgslam.cli.main import main
-    from mgslam.eval.trajectory import Trajectory, write_tum
+    from mgslam.trajectory import Trajectory, write_tum
 
     frames = _frames(sequence)
     run = tmp_path / "run"

@@ -18,11 +18,11 @@ import exact_room
 import numpy as np
 import pytest
 
+from mgslam.bench.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
 from mgslam.errors import MgslamError
 from mgslam.eval.metrics import ate, rpe
-from mgslam.eval.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
-from mgslam.eval.trajectory import Trajectory
 from mgslam.geometry import invert_pose
+from mgslam.trajectory import Trajectory
 
 ORB_ATE = 0.075  # of the path length (the camera moves 2.15 m)
 ORB_ROTATION_DEG = 1.0  # RPE rotation RMSE per frame pair (the camera turns 2.65 degrees a frame)

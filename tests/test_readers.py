@@ -21,8 +21,8 @@ from mgslam.data.replica import ReplicaReader
 from mgslam.data.scannet import ScannetReader
 from mgslam.data.tum import TUM_CAMERAS, TumReader, freiburg_number
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, write_tum
 from mgslam.geometry import make_pose, quat_to_rot, rot_to_quat
+from mgslam.trajectory import Trajectory, write_tum
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 EUROC_MICRO = SHARED / "euroc_v101_micro"

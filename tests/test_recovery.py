@@ -16,9 +16,9 @@ from mgslam.backend.solvers import D, ISAM2Backend, X
 from mgslam.config import load_config
 from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
-from mgslam.eval.trajectory import Trajectory, read_tum
 from mgslam.factors.batches import BatchKind
 from mgslam.slam import run_slam
+from mgslam.trajectory import Trajectory, read_tum
 
 SIZE = (160, 120)
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"

@@ -135,7 +135,7 @@ def test_judge_tracking_flags_nan_and_unmarked_blank_frames(base, tmp_path: Path
     """A fake result with a NaN pose and an unmarked blank frame fails the tracking check."""
     from types import SimpleNamespace
 
-    from mgslam.eval.trajectory import Trajectory, write_tum
+    from mgslam.trajectory import Trajectory, write_tum
 
     frames = list(base.frames[:6])
     frames[3] = type(frames[3])(
@@ -180,8 +180,8 @@ def test_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
 
 
 def test_segments_and_finite_filter() -> None:
-    from mgslam.eval.trajectory import Trajectory
     from mgslam.slam import _finite_poses, _segments
+    from mgslam.trajectory import Trajectory
 
     assert _segments([5, 3, 4, 9, 11, 10, 20]) == [[3, 5], [9, 11], [20, 20]]
     poses = np.repeat(np.eye(4)[None], 4, axis=0)

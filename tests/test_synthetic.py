@@ -27,8 +27,8 @@ from mgslam.data.synthetic import (
 )
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, camera_rays
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_tum, write_tum
 from mgslam.geometry import invert_pose, look_at, rotation_angle
+from mgslam.trajectory import Trajectory, read_tum, write_tum
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FR1_XYZ = SHARED / "trajectories" / "tum" / "freiburg1_xyz-groundtruth.txt"

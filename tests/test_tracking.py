@@ -14,8 +14,8 @@ from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.eval.metrics import ate, rpe
-from mgslam.eval.trajectory import read_tum
 from mgslam.slam import run_slam
+from mgslam.trajectory import read_tum
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FRAMES = 30

@@ -16,7 +16,8 @@ from scipy.spatial.transform import Rotation
 from mgslam.cli import main as cli_main
 from mgslam.errors import MgslamError
 from mgslam.eval.associate import associate
-from mgslam.eval.trajectory import (
+from mgslam.geometry import rotation_angle
+from mgslam.trajectory import (
     Trajectory,
     read_euroc_cam_txt,
     read_euroc_csv,
@@ -27,7 +28,6 @@ from mgslam.eval.trajectory import (
     write_kitti,
     write_tum,
 )
-from mgslam.geometry import rotation_angle
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_data = pytest.mark.skipif(

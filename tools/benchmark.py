@@ -18,9 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mgslam.config import parse_override
-from mgslam.errors import MgslamError
-from mgslam.eval.benchmark import (
+from mgslam.bench.benchmark import (
     DATA_ENV,
     SYSTEMS,
     BenchConfig,
@@ -30,6 +28,8 @@ from mgslam.eval.benchmark import (
     run_benchmark,
     summarize,
 )
+from mgslam.config import parse_override
+from mgslam.errors import MgslamError
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -35,11 +35,11 @@ from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
 from mgslam.frontend.flow import to_grey
-from mgslam.frontend.sampler import make_sampler
 from mgslam.loop.detection import REFERENCE_WIDTH, LoopVerifier
 from mgslam.loop.embedding import GradientDescriptor, ImageEmbedder, WeightsUnavailable, load_clip
+from mgslam.pipeline import make_sampler
+from mgslam.trajectory import Trajectory
 
 RATE = 15.0
 

@@ -605,7 +605,7 @@ class Scenes:
     def sequence(self, plan: list[tuple[int, np.ndarray | None, str]]) -> FrameList:
         """Frames from (path index or rotation key, pose or None, 'ok'|'blank') items."""
         from mgslam.data.frame import Frame
-        from mgslam.eval.trajectory import Trajectory
+        from mgslam.trajectory import Trajectory
 
         frames, stamps, poses = [], [], []
         for i, (source, pose, kind) in enumerate(plan):
@@ -792,7 +792,7 @@ def check_interrupt(work: Path, base: FrameList, at: int = 20) -> Result:
     """Ctrl-C mid-run: the run stops and writes a complete, consistent folder. The signal comes
     when frame ``at`` is read, which is up to a few frames ahead of tracking (frames are read
     ahead on a thread), so the run stops at frame ``at`` or a little before."""
-    from mgslam.eval.trajectory import read_tum
+    from mgslam.trajectory import read_tum
 
     out = work / "interrupt"
     reader = Interrupting(base, at)
@@ -820,7 +820,7 @@ def check_interrupt(work: Path, base: FrameList, at: int = 20) -> Result:
 def check_error_mid_run(work: Path, base: FrameList, at: int = 20) -> Result:
     """A reader error mid-run (e.g. an image of another size): outputs so far, then the error."""
     from mgslam.errors import MgslamError
-    from mgslam.eval.trajectory import read_tum
+    from mgslam.trajectory import read_tum
 
     out = work / "error-mid-run"
     reader = Interrupting(base, at, MgslamError("image is 40x30, expected 160x120", "x.png"))
@@ -843,7 +843,7 @@ def check_error_mid_run(work: Path, base: FrameList, at: int = 20) -> Result:
 def check_hard_kill(work: Path, base: FrameList, at: int = 23, every: int = 10) -> Result:
     """A kill mid-run (nothing runs after it): the periodic checkpoint holds the poses so far."""
     import mgslam.slam as slam
-    from mgslam.eval.trajectory import read_tum
+    from mgslam.trajectory import read_tum
 
     out = work / "hard-kill"
     reader = Interrupting(base, at, _Stop())

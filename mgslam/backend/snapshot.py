@@ -65,7 +65,7 @@ import tempfile
 import zipfile
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import gtsam
 import numpy as np
@@ -76,7 +76,23 @@ from mgslam.factors.batches import BatchKind
 
 if TYPE_CHECKING:
     from mgslam.backend.solvers import GraphBackend
-    from mgslam.frontend.tracker import Tracker
+    from mgslam.camera import Intrinsics
+
+
+class SnapshotSource(Protocol):
+    """What a snapshot is taken of: the frontend's tracker, as far as the backend reads it.
+
+    ``graph`` is its patch graph (frames, patches, edge sets), ``records`` its frame records
+    (frame, timestamp, path); the backend layer names no frontend type.
+    """
+
+    graph: Any
+    backend: GraphBackend
+    records: Any
+    calib: Any
+    intrinsics: Intrinsics
+    huber: float
+
 
 SNAPSHOT_VERSION = 2
 KIND_CODES = {BatchKind.WINDOW: 0, BatchKind.FROZEN: 1, BatchKind.LOOP: 2, BatchKind.PRIOR: 3}
@@ -148,7 +164,7 @@ def _concat(parts: list[np.ndarray], shape: tuple[int, ...], dtype: Any) -> np.n
     return np.concatenate([np.asarray(p).reshape((-1, *shape[1:])) for p in parts]).astype(dtype)
 
 
-def _pose_frames(tracker: Tracker) -> list[int]:
+def _pose_frames(tracker: SnapshotSource) -> list[int]:
     """Graph frames first, then every other frame whose pose variable a factor uses."""
     frames = [int(f) for f in tracker.graph.frames]
     known = set(frames)
@@ -262,7 +278,7 @@ def _edge_error(backend: GraphBackend, name: str) -> float | None:
     return 0.5 * float(np.sum(res * res))
 
 
-def snapshot_arrays(tracker: Tracker) -> dict[str, np.ndarray]:
+def snapshot_arrays(tracker: SnapshotSource) -> dict[str, np.ndarray]:
     """The tracker's graph, the backend's factor batches and estimate as named arrays."""
     graph, backend = tracker.graph, tracker.backend
     registry = backend.registry
@@ -379,7 +395,7 @@ def snapshot_arrays(tracker: Tracker) -> dict[str, np.ndarray]:
     return arrays
 
 
-def save_snapshot(path: Path, tracker: Tracker) -> None:
+def save_snapshot(path: Path, tracker: SnapshotSource) -> None:
     """Write the snapshot atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")

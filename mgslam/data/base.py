@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import cv2
@@ -12,7 +12,7 @@ import numpy as np
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 
 def load_rgb(path: str | Path) -> np.ndarray:
@@ -95,3 +95,15 @@ class SequenceReader(ABC):
     def ground_truth(self) -> Trajectory | None:
         """Camera-to-world ground-truth poses where the dataset has them."""
         return None
+
+
+def select_frames(frames: Iterable[Frame], stride: int, max_frames: int) -> Iterator[Frame]:
+    """Every ``stride``-th frame, at most ``max_frames`` of them (0: all)."""
+    count = 0
+    for position, frame in enumerate(frames):
+        if position % max(stride, 1):
+            continue
+        if max_frames and count >= max_frames:
+            return
+        count += 1
+        yield frame

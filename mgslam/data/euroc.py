@@ -11,7 +11,7 @@ import yaml
 from mgslam.camera import Intrinsics
 from mgslam.data.folder import ImageListReader, calib_intrinsics, load_gt
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_euroc_csv
+from mgslam.trajectory import Trajectory, read_euroc_csv
 
 RADTAN_NAMES = ("radial-tangential", "radtan", "plumb_bob")
 

@@ -20,7 +20,7 @@ from mgslam.data.base import ImagePreprocessor, SequenceReader, load_rgb
 from mgslam.data.calib import CALIB_FORMAT, read_calib
 from mgslam.data.frame import Frame
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_trajectory
+from mgslam.trajectory import Trajectory, read_trajectory
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")

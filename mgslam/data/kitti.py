@@ -23,7 +23,7 @@ from mgslam.data.folder import (
     load_gt,
 )
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_kitti
+from mgslam.trajectory import Trajectory, read_kitti
 
 KITTI_RATE = 10.0  # Hz, where a sequence has no times.txt
 # image folder -> the calib.txt row of its camera, in order of preference (image_0 and image_l

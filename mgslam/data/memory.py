@@ -8,7 +8,7 @@ from pathlib import Path
 from mgslam.camera import Intrinsics
 from mgslam.data.base import SequenceReader
 from mgslam.data.frame import Frame
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 
 class FrameList(SequenceReader):

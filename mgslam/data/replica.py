@@ -16,7 +16,7 @@ from mgslam.data.folder import (
     natural_key,
 )
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 REPLICA_CAMERA = Intrinsics(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_RATE = 30.0  # Hz; the renders carry no timestamps

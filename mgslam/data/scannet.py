@@ -17,7 +17,7 @@ from mgslam.data.folder import (
     load_gt,
 )
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 SCANNET_RATE = 30.0  # Hz
 

@@ -31,8 +31,8 @@ from mgslam.data.synthetic_scene import (
     render_view,
 )
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_trajectory, write_tum
 from mgslam.geometry import look_at
+from mgslam.trajectory import Trajectory, read_trajectory, write_tum
 
 __all__ = [
     "DEPTH_SCALE",

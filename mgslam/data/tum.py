@@ -11,7 +11,7 @@ from mgslam.camera import Intrinsics
 from mgslam.data.calib import CALIB_FORMAT, read_calib
 from mgslam.data.folder import ImageListReader, calib_intrinsics, image_size, load_gt
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import read_tum
+from mgslam.trajectory import read_tum
 
 # The benchmark's published RGB calibrations: fx fy cx cy, distortion (k1 k2 p1 p2 k3).
 TUM_CAMERAS: dict[int, tuple[float, float, float, float, tuple[float, ...]]] = {

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
 from mgslam.geometry import make_pose
+from mgslam.trajectory import Trajectory
 
 ALIGN_MODES = ("sim3", "se3", "none")
 

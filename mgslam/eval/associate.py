@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 
 def nearest_stamps(

@@ -15,8 +15,8 @@ from mgslam.atomic import write_json
 from mgslam.errors import MgslamError
 from mgslam.eval.align import align as align_trajectory
 from mgslam.eval.associate import associate
-from mgslam.eval.trajectory import Trajectory, read_trajectory
 from mgslam.geometry import invert_pose
+from mgslam.trajectory import Trajectory, read_trajectory
 
 
 @dataclass

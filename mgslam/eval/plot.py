@@ -10,7 +10,7 @@ from matplotlib.figure import Figure
 
 from mgslam.atomic import atomic_open
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
+from mgslam.trajectory import Trajectory
 
 AXIS_NAMES = ("x", "y", "z")
 

@@ -8,8 +8,8 @@ import numpy as np
 
 from mgslam.atomic import atomic_open
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_tum, write_euroc_csv, write_kitti, write_tum
 from mgslam.inspect.graph import GraphSnapshot
+from mgslam.trajectory import Trajectory, read_tum, write_euroc_csv, write_kitti, write_tum
 
 FORMATS = ("kitti", "euroc", "tum")
 TRAJECTORY_NAME = "trajectory.tum"

@@ -9,34 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from typing import Protocol
 
 import cv2
 import numpy as np
 
 from mgslam.errors import MgslamError
-
-
-@dataclass
-class FlowResult:
-    """Per edge: ``targets`` (E, 2) pixels and ``confidence`` (E,) in [0, 1]."""
-
-    targets: np.ndarray
-    confidence: np.ndarray
-
-
-class PatchFlow(Protocol):
-    """Predicts flow targets and confidences for edges (host frame, target frame, patch centre)."""
-
-    def predict(
-        self,
-        images: Mapping[int, np.ndarray],
-        hosts: np.ndarray,
-        targets: np.ndarray,
-        centres: np.ndarray,
-        reprojections: np.ndarray,
-    ) -> FlowResult: ...
+from mgslam.frontend.flow_types import FlowResult, PatchFlow
 
 
 class LKFlow:

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
-
-from mgslam.errors import MgslamError
 
 
 class PatchSampler(Protocol):
@@ -50,24 +48,3 @@ class RandomSampler:
             keep = np.argsort(-(gx + gy), kind="stable")[:count]
             xs, ys = xs[keep], ys[keep]
         return np.stack([xs, ys], axis=1).astype(np.float64)
-
-
-def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> PatchSampler:
-    """``random``, or ``render`` (render-guided; needs the running ``mapper``)."""
-    if kind == "random":
-        return RandomSampler(border=border, seed=seed)
-    if kind == "render":
-        if mapper is None:
-            raise MgslamError("sampler 'render' needs the Gaussian map (mapping.enabled true)")
-        from mgslam.mapping.render_sampler import RenderGuidedSampler
-
-        c = mapper.cfg
-        return RenderGuidedSampler(
-            mapper.render_rgb,
-            border=border,
-            seed=seed,
-            cells=(c["sampler_cells_x"], c["sampler_cells_y"]),
-            radius=c["sampler_radius"],
-            downscale=c["sampler_downscale"],
-        )
-    raise MgslamError(f"sampler {kind!r} is not available (known: random, render)")

@@ -26,15 +26,16 @@ import numpy as np
 from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
-from mgslam.eval.trajectory import Trajectory
 from mgslam.factors.batches import BatchKind
 from mgslam.factors.gauge import make_distance_factor
 from mgslam.factors.reprojection import PairEdges, bearings
-from mgslam.frontend.flow import FlowResult, LKFlow, PatchFlow, to_grey
+from mgslam.frontend.flow import LKFlow, to_grey
+from mgslam.frontend.flow_types import FlowResult, PatchFlow
 from mgslam.frontend.patch_graph import EdgeSet, PatchGraph
 from mgslam.frontend.projection import reproject
 from mgslam.frontend.sampler import PatchSampler
 from mgslam.geometry import invert_pose
+from mgslam.trajectory import Trajectory
 
 MIN_CONFIDENCE = 0.05
 MIN_EDGES = 3

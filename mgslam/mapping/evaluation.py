@@ -18,11 +18,11 @@ import torch
 
 from mgslam.camera import Intrinsics
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory, read_tum
 from mgslam.mapping.gaussians import MapSnapshot
 from mgslam.mapping.losses import psnr, ssim
 from mgslam.mapping.mapper import MAP_NAME, render_snapshot
 from mgslam.mapping.ply import read_ply
+from mgslam.trajectory import Trajectory, read_tum
 
 MATCH_TOLERANCE_S = 1e-4
 
@@ -77,8 +77,8 @@ def render_pose(run: MappedRun, pose: np.ndarray) -> np.ndarray:
 
 def input_frames(run: MappedRun, every: int = 1) -> Iterator[tuple[int, Any, np.ndarray, bool]]:
     """(trajectory index, Frame, estimated pose, is keyframe) of every ``every``-th posed frame."""
+    from mgslam.data.base import select_frames
     from mgslam.data.detect import open_sequence
-    from mgslam.slam import select_frames
 
     src = run.summary["input"]
     path = Path(src["path"])

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mgslam.frontend.flow import FlowResult
+from mgslam.frontend.flow_types import FlowResult
 from mgslam.frontend.patchnet.correlation import patch_grid
 from mgslam.frontend.patchnet.network import RES, PatchNet
 

@@ -101,7 +101,7 @@ def _loop_file(spec: SequenceSpec, cache: Path, count: int) -> Path:
     partial or repeated loop is the same motion, not the same coordinates, as the full lap.
     """
     from mgslam.data.synthetic import camera_path
-    from mgslam.eval.trajectory import Trajectory, write_tum
+    from mgslam.trajectory import Trajectory, write_tum
 
     name = f"loop-{spec.laps}x{spec.frames}-first{count}-{spec.rate:g}hz-s{spec.seed}.txt"
     path = cache / "paths" / name
@@ -252,7 +252,7 @@ def _run_ours(spec: TrialSpec) -> dict[str, Any]:
 
 
 def _run_peer(spec: TrialSpec) -> dict[str, Any]:
-    from mgslam.eval.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
+    from mgslam.bench.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
 
     frames, gt = _frames(spec)
     if spec.system == "orb-vo":

@@ -27,8 +27,8 @@ import numpy as np
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.errors import MgslamError
-from mgslam.eval.trajectory import Trajectory
 from mgslam.geometry import invert_pose, make_pose
+from mgslam.trajectory import Trajectory
 
 __all__ = ["PeerResult", "colmap_mapping", "orb_vo", "peer_ate"]
 

@@ -1,0 +1,1 @@
+"""Benchmarks: the harness that runs ours beside its peers (ORB VO, COLMAP), above the pipeline."""
