@@ -1,6 +1,9 @@
 """Configuration: YAML files in configs/ merged with user files and command-line overrides.
 
-Every key must exist in ``configs/default.yaml``; values keep the default's type.
+Every key must exist in ``configs/default.yaml``; values keep the default's type and stay in the
+range their section's dataclass (``DataConfig``, ``FrontendConfig``, ...) declares, else the
+layer that set them gets one error line (``frontend.patch_lifetime: 0 must be >= 1``).
+``Config.typed()`` gives the merged configuration as those dataclasses.
 
 The YAML files live in the repository's top-level ``configs/`` folder, which pyproject.toml installs
 as the package ``mgslam.configs`` (a wheel holds them under ``mgslam/configs/``).
@@ -9,7 +12,9 @@ as the package ``mgslam.configs`` (a wheel holds them under ``mgslam/configs/``)
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -36,6 +41,192 @@ CONFIG_DIR = _config_dir()
 PRESETS = ("default", "tum", "euroc", "replica", "scannet", "kitti", "synthetic")
 
 
+@dataclass(frozen=True)
+class Check:
+    """A value's allowed range: ``lo`` (excluded where ``strict``) to ``hi``, or ``choices``."""
+
+    lo: float | None = None
+    hi: float | None = None
+    strict: bool = False
+    choices: tuple[str, ...] = ()
+
+    def problem(self, value: Any) -> str | None:
+        """Why ``value`` is out of range, or None."""
+        if self.choices and value not in self.choices:
+            return f"{value!r} must be one of {', '.join(self.choices)}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return None
+        if self.lo is not None and (value <= self.lo if self.strict else value < self.lo):
+            return f"{value:g} must be {'>' if self.strict else '>='} {self.lo:g}"
+        if self.hi is not None and value > self.hi:
+            return f"{value:g} must be <= {self.hi:g}"
+        return None
+
+
+def _f(**check: Any) -> Any:
+    """A dataclass field whose value ``Check(**check)`` admits (no default: the YAML has it)."""
+    return field(metadata={"check": Check(**check)})
+
+
+POSITIVE = {"lo": 0.0, "strict": True}
+FRACTION = {"lo": 0.0, "hi": 1.0}
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Input frames: the size they are resized to and which of them are read."""
+
+    width: int = _f(lo=16)
+    height: int = _f(lo=16)
+    stride: int = _f(lo=1)
+    max_frames: int = _f(lo=0)
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """The patch graph and tracker (``removal_window`` is read by nothing yet)."""
+
+    patches_per_frame: int = _f(lo=1)
+    patch_size: int = _f(lo=1)
+    optimization_window: int = _f(lo=1)
+    removal_window: int = _f(lo=1)
+    patch_lifetime: int = _f(lo=1)
+    keyframe_threshold: float = _f(lo=0)
+    motion_damping: float = _f(**FRACTION)
+    init_frames: int = _f(lo=2)
+    init_min_parallax: float = _f(lo=0)
+    iterations: int = _f(lo=1)
+    relocalize_after: int = _f(lo=1)
+    coarse_patches: int = _f(lo=4)
+    min_pnp_inliers: int = _f(lo=4)
+    sampler: str = _f(choices=("random", "render"))
+    border: int = _f(lo=0)
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Patch flow: Lucas-Kanade's window and confidences, or a network's checkpoint."""
+
+    kind: str = _f(choices=("lk", "learned", "dpvo"))
+    weights: str = field()
+    lk_window: int = _f(lo=3)
+    lk_levels: int = _f(lo=0)
+    fb_threshold: float = _f(**POSITIVE)
+    photo_threshold: float = _f(**POSITIVE)
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """The solver, its robust loss, relinearization thresholds and gauge priors."""
+
+    kind: str = _f(choices=("isam2", "batch"))
+    huber: float = _f(lo=0)
+    relinearize_threshold: float = _f(lo=0)
+    depth_relinearize_threshold: float = _f(lo=0)
+    loop_relinearize_threshold: float = _f(lo=0)
+    relinearize_skip: int = _f(lo=1)
+    pose_prior_sigma: float = _f(**POSITIVE)
+    scale_prior_sigma: float = _f(**POSITIVE)
+    depth_prior_sigma: float = _f(**POSITIVE)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure: the descriptor, candidate thresholds and verification."""
+
+    enabled: bool = field()
+    descriptor: str = _f(choices=("clip", "gradient"))
+    clip_model: str = field()
+    clip_pretrained: str = field()
+    tau_sim: float = _f(lo=-1.0, hi=1.0)
+    tau_sim_fallback: float = _f(lo=-1.0, hi=1.0)
+    tau_flow: float = _f(lo=0)
+    r_recent: int = _f(lo=0)
+    min_inliers: int = _f(lo=5)
+    max_error: float = _f(**POSITIVE)
+    max_candidates: int = _f(lo=1)
+    cooldown: int = _f(lo=0)
+    batch_size: int = _f(lo=1)
+    iterations: int = _f(lo=1)
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """The Gaussian map: window training, losses, learning rates, seeding, render sampler."""
+
+    enabled: bool = field()
+    window: int = _f(lo=1)
+    iterations: int = _f(lo=0)
+    final_iterations: int = _f(lo=0)
+    ssim_weight: float = _f(**FRACTION)
+    scale_threshold: float = _f(**POSITIVE)
+    scale_weight: float = _f(lo=0)
+    prune_opacity: float = _f(**FRACTION)
+    lr_means: float = _f(lo=0)
+    lr_quats: float = _f(lo=0)
+    lr_scales: float = _f(lo=0)
+    lr_opacity: float = _f(lo=0)
+    lr_colours: float = _f(lo=0)
+    train_downscale: int = _f(lo=1)
+    final_seconds: float = _f(lo=0)
+    final_downscale: int = _f(lo=1)
+    final_fine_fraction: float = _f(**FRACTION)
+    seed_stride: int = _f(lo=0)
+    seed_alpha: float = _f(**FRACTION)
+    seed_error: float = _f(lo=0)
+    seed_depth_ratio: float = _f(lo=0)
+    sampler_cells_x: int = _f(lo=1)
+    sampler_cells_y: int = _f(lo=1)
+    sampler_radius: int = _f(lo=0)
+    sampler_downscale: int = _f(lo=1)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The run's seed and thread count (0: the libraries' defaults)."""
+
+    seed: int = _f(lo=0)
+    threads: int = _f(lo=0)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The whole configuration, one dataclass per section."""
+
+    data: DataConfig
+    frontend: FrontendConfig
+    flow: FlowConfig
+    backend: BackendConfig
+    loop: LoopConfig
+    mapping: MappingConfig
+    run: RunConfig
+
+
+SECTIONS: dict[str, type] = {
+    "data": DataConfig,
+    "frontend": FrontendConfig,
+    "flow": FlowConfig,
+    "backend": BackendConfig,
+    "loop": LoopConfig,
+    "mapping": MappingConfig,
+    "run": RunConfig,
+}
+CHECKS: dict[str, Check] = {
+    f"{section}.{f.name}": f.metadata["check"]
+    for section, cls in SECTIONS.items()
+    for f in dataclasses.fields(cls)
+    if "check" in f.metadata
+}
+
+
+def check_value(name: str, value: Any, source: str) -> None:
+    """Raise the one-line error for ``name`` (``section.key``) where ``value`` is out of range."""
+    check = CHECKS.get(name)
+    problem = None if check is None else check.problem(value)
+    if problem is not None:
+        raise MgslamError(f"{name}: {problem}", source)
+
+
 class Config(dict):
     """A nested dict whose sections and values can also be read as attributes."""
 
@@ -48,6 +239,18 @@ class Config(dict):
 
     def to_dict(self) -> dict[str, Any]:
         return copy.deepcopy(dict(self))
+
+    def typed(self) -> Settings:
+        """The configuration as one dataclass per section (every key of every section)."""
+        sections = {}
+        for name, cls in SECTIONS.items():
+            values = copy.deepcopy(dict(self[name]))
+            try:
+                sections[name] = cls(**values)
+            except TypeError as exc:  # a key of default.yaml that the dataclass lacks, or back
+                msg = f"config section {name!r} does not fit {cls.__name__}: {exc}"
+                raise MgslamError(msg) from None
+        return Settings(**sections)
 
 
 def _load_yaml(path: Path | Traversable) -> dict[str, Any]:
@@ -104,6 +307,7 @@ def _merge(base: dict[str, Any], update: Mapping[str, Any], source: str, prefix:
             _merge(base[key], value, source, f"{name}.")
         else:
             base[key] = _coerce(value, base[key], name, source)
+            check_value(name, base[key], source)
 
 
 def parse_override(text: str) -> dict[str, Any]:
@@ -132,6 +336,9 @@ def load_config(
     """Defaults, then the dataset ``preset``, then user ``files``, then ``overrides``."""
     default_path = CONFIG_DIR / "default.yaml"
     config = _load_yaml(default_path)
+    for section, values in config.items():
+        for key, value in values.items() if isinstance(values, dict) else ():
+            check_value(f"{section}.{key}", value, str(default_path))
     layers: list[tuple[str, Mapping[str, Any]]] = []
     if preset and preset != "default":
         path = CONFIG_DIR / f"{preset}.yaml"
