@@ -9,7 +9,6 @@ import numpy as np
 import open3d as o3d
 import pycolmap
 import pytest
-from test_inspect import synthetic_run
 
 from mgslam.cli.main import main
 from mgslam.geometry import invert_pose
@@ -18,8 +17,8 @@ from mgslam.trajectory import read_euroc_csv, read_kitti, read_tum
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return synthetic_run(tmp_path_factory)
+def run_dir(synthetic_run_dir: Path) -> Path:
+    return synthetic_run_dir
 
 
 @pytest.fixture(scope="module")

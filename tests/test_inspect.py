@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 from pathlib import Path
@@ -13,51 +12,16 @@ import pytest
 
 from mgslam.backend.snapshot import SNAPSHOT_VERSION, load_snapshot
 from mgslam.cli.main import main
-from mgslam.config import load_config
-from mgslam.data.frame import Frame
-from mgslam.data.memory import FrameList
-from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
 from mgslam.inspect.dot import graph_dot
 from mgslam.inspect.graph import GraphSnapshot
 from mgslam.inspect.plots import hessian_blocks, variable_order
 from mgslam.inspect.rebuild import edge_residuals, rebuilt_errors
-from mgslam.slam import run_slam
-
-FRAMES = 20
-
-
-@functools.cache
-def _synthetic_run(base: Path) -> Path:
-    """Track the first frames of the built-in loop at 320x240 once per test session."""
-    intrinsics = synthetic_intrinsics(320, 240)
-    path = camera_path("loop", 400, 15.0, 0).subset(np.arange(FRAMES))
-    scene = build_scene(0)
-    images = base / "rgb"
-    images.mkdir(parents=True)
-    frames = []
-    for i, (t, pose) in enumerate(zip(path.timestamps, path.poses, strict=True)):
-        rgb = render_view(scene, pose, intrinsics)[0]
-        file = images / f"{i:04d}.png"
-        cv2.imwrite(str(file), rgb[:, :, ::-1])
-        frames.append(Frame(i, float(t), rgb, intrinsics, pose, str(file)))
-    config = load_config(
-        "synthetic",
-        overrides=[{"loop": {"enabled": False}, "mapping": {"enabled": False}}],
-    )
-    out = base / "run"
-    run_slam(FrameList(frames, path, "synthetic-inspect"), config, out, progress=False)
-    return out
-
-
-def synthetic_run(factory: pytest.TempPathFactory) -> Path:
-    """The session's synthetic run folder (shared with tests/test_export.py)."""
-    return _synthetic_run(factory.getbasetemp() / "inspect-run")
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return synthetic_run(tmp_path_factory)
+def run_dir(synthetic_run_dir: Path) -> Path:
+    return synthetic_run_dir
 
 
 @pytest.fixture(scope="module")

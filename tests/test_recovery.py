@@ -5,6 +5,7 @@ frames lost where they could have been relocated."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import gtsam
@@ -14,30 +15,13 @@ import pytest
 from mgslam.backend import solvers
 from mgslam.backend.solvers import D, ISAM2Backend, X
 from mgslam.config import load_config
-from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.factors.batches import BatchKind
 from mgslam.slam import run_slam
-from mgslam.trajectory import Trajectory, read_tum
+from mgslam.trajectory import read_tum
 
-SIZE = (160, 120)
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 RPY = REAL / "rgbd_dataset_freiburg1_rpy"
-
-
-def _loop_room(indices: list[int]) -> FrameList:
-    """Frames of the built-in room along its loop path (small), in the order given."""
-    from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
-
-    intrinsics = synthetic_intrinsics(*SIZE)
-    scene = build_scene(0)
-    path = camera_path("loop", 400, 15.0, 0)
-    frames = [
-        Frame(k, k / 15.0, render_view(scene, path.poses[i], intrinsics)[0], intrinsics)
-        for k, i in enumerate(indices)
-    ]
-    stamps = np.arange(len(indices)) / 15.0
-    return FrameList(frames, Trajectory(stamps, path.poses[indices]))
 
 
 def _config(**sections: dict) -> dict:
@@ -47,12 +31,14 @@ def _config(**sections: dict) -> dict:
     return load_config("synthetic", overrides=[layer])
 
 
-def test_new_segments_continue_at_the_old_scene_depth(tmp_path: Path) -> None:
+def test_new_segments_continue_at_the_old_scene_depth(
+    room: Callable[..., FrameList], tmp_path: Path
+) -> None:
     """Two jumps to unseen views start two new segments, each at the scene depth the one before
     ended at. The depths of a restart were scaled twice (a view of the triangulated points was
     scaled in place, then again), so a chain of restarts on fr1/rpy shrank the scene to 0.006 of
     its depth until iSAM2 found the system indeterminate."""
-    reader = _loop_room([*range(18), *range(200, 216), *range(100, 116)])
+    reader = room([*range(18), *range(200, 216), *range(100, 116)])
     summary = run_slam(reader, _config(), tmp_path / "run", progress=False).summary
     depths = summary["segment_depths"]
     assert [d["frame"] for d in depths] == summary["segments"] and len(depths) == 3
@@ -62,23 +48,27 @@ def test_new_segments_continue_at_the_old_scene_depth(tmp_path: Path) -> None:
     assert depths[-1]["depth"] < 2.0 * depths[0]["depth"]  # measured 1.06 (2.9 and 17 before)
 
 
-def test_a_lost_frame_is_relocated_against_older_keyframes(tmp_path: Path) -> None:
+def test_a_lost_frame_is_relocated_against_older_keyframes(
+    room: Callable[..., FrameList], tmp_path: Path
+) -> None:
     """The camera jumps back to where it was 12 frames before: the motion model's guess is far
     off, and the frame is located by aligning older keyframes' patches into it from scratch
     (without: frames 30-34 lost, 8.4 cm)."""
-    reader = _loop_room([*range(30), *range(18, 34)])
+    reader = room([*range(30), *range(18, 34)])
     summary = run_slam(reader, _config(), tmp_path / "run", progress=False).summary
     assert summary["relocated_frames"] == [30] and summary["lost_frames"] == []
     assert summary["segments"] == [0]
     assert summary["ate"]["ate.rmse"] < 0.04  # measured 0.018 m
 
 
-def test_a_20_frame_blackout_returns_to_the_same_trajectory(tmp_path: Path) -> None:
+def test_a_20_frame_blackout_returns_to_the_same_trajectory(
+    room: Callable[..., FrameList], tmp_path: Path
+) -> None:
     """Blank frames while the camera moves on: the frames after them continue the segment, in
     its frame and scale (one Sim(3) aligns before and after together)."""
     from mgslam.eval.metrics import ate
 
-    reader = _loop_room(list(range(70)))
+    reader = room(list(range(70)))
     for frame in reader.frames[26:46]:
         frame.image = np.zeros_like(frame.image)
     result = run_slam(reader, _config(), tmp_path / "run", progress=False)
@@ -94,11 +84,13 @@ def test_a_20_frame_blackout_returns_to_the_same_trajectory(tmp_path: Path) -> N
 
 
 @pytest.mark.slow
-def test_a_loop_joins_a_new_segment_to_the_old_map(tmp_path: Path) -> None:
+def test_a_loop_joins_a_new_segment_to_the_old_map(
+    room: Callable[..., FrameList], tmp_path: Path
+) -> None:
     """A jump to an unseen part of the room starts a new segment; when the camera comes back to
     the start, the loop between the segments removes the new one's gauge, and one Sim(3) aligns
     the whole trajectory (measured 0.41 m over the 260 frames; 1.40 m unjoined)."""
-    reader = _loop_room([*range(40), *range(200, 400), *range(20)])
+    reader = room([*range(40), *range(200, 400), *range(20)])
     config = _config(loop={"enabled": True, "descriptor": "gradient", "r_recent": 5})
     summary = run_slam(reader, config, tmp_path / "run", progress=False).summary
     assert len(summary["segments"]) == 2
@@ -174,14 +166,16 @@ class _FailingOnce:
         return result
 
 
-def test_a_solver_failure_mid_run_does_not_end_it(tmp_path: Path, monkeypatch, capsys) -> None:
+def test_a_solver_failure_mid_run_does_not_end_it(
+    room: Callable[..., FrameList], tmp_path: Path, monkeypatch, capsys
+) -> None:
     """The run goes on after the failure, counts it in the summary and warns in one line."""
     made = solvers.ISAM2Backend._new_isam
     _FailingOnce.calls = 0
     monkeypatch.setattr(
         solvers.ISAM2Backend, "_new_isam", lambda self: _FailingOnce(made(self), fail_at=25)
     )
-    reader = _loop_room(list(range(40)))
+    reader = room(list(range(40)))
     result = run_slam(reader, _config(), tmp_path / "run", progress=False)
     summary = result.summary
     assert summary["frames"] == 40 and not summary["interrupted"] and "error" not in summary
