@@ -13,11 +13,10 @@ from mgslam.bench.benchmark import (
     SequenceSpec,
     TrialSpec,
     default_sequences,
-    format_table,
     prepare_sequences,
     run_trials,
-    summarize,
 )
+from mgslam.bench.summary import format_table, summarize
 from mgslam.data.synthetic import camera_path, render_sequence, sequence_complete
 from mgslam.errors import MgslamError
 from mgslam.trajectory import write_tum

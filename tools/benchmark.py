@@ -2,32 +2,36 @@
 
     .venv/bin/python tools/benchmark.py [--quick] [--trials N] [--jobs N] [--frames N]
         [--size WxH] [--sequences a,b] [--systems a,b] [--cache DIR] [--ray ADDRESS]
+        [--record FILE | --no-record]
 
 Sequences (rendered once into --cache): loop-room (the 400-frame loop), tum-fr1-xyz and
 euroc-v1_01 (their ground-truth motion in the synthetic room), long-loop (three laps).
 Systems: ours (loop closure and mapping on), ours-noloop (both off), orb-vo, colmap (on our
 keyframes). Each figure is the median over the trials; every trial runs in its own process.
+The result goes on record as JSON under docs/results/ (machine, commit, command, summary rows,
+trials; see mgslam/bench/record.py), which tools/readme_tables.py turns into README tables.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
 
 from mgslam.bench.benchmark import (
     DATA_ENV,
-    SYSTEMS,
     BenchConfig,
     default_sequences,
-    format_table,
-    records_json,
     run_benchmark,
-    summarize,
+    spec_dict,
 )
+from mgslam.bench.record import make_record, write_record
+from mgslam.bench.summary import SYSTEMS, format_table, records_json, summarize
 from mgslam.config import parse_override
 from mgslam.errors import MgslamError
 
@@ -49,10 +53,14 @@ def _positive(text: str) -> int:
     return value
 
 
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results"
+
+
 def _default_data() -> Path:
     """$MGSLAM_DATA, else the checkout's sibling ``shared/data`` folder."""
     env = os.environ.get(DATA_ENV, "")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+    return Path(env) if env else ROOT.parent / "shared" / "data"
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -78,6 +86,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--colmap-stride", type=_positive, default=5, help="without our keyframes")
     p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (trial i: seed + i)")
     p.add_argument("--json", type=Path, help="also write every trial's figures here")
+    p.add_argument(
+        "--record",
+        type=Path,
+        help=f"the result file (default {RESULTS.relative_to(ROOT)}/benchmark-DATE.json; "
+        "--quick: none); tools/readme_tables.py builds README tables from these",
+    )
+    p.add_argument("--no-record", action="store_true", help="write no result file")
     p.add_argument(
         "--set",
         action="append",
@@ -134,7 +149,42 @@ def config_from(args: argparse.Namespace) -> BenchConfig:
     )
 
 
+def record_path(args: argparse.Namespace) -> Path | None:
+    """Where the result file goes: --record, else a dated file under docs/results (not --quick)."""
+    if args.no_record or (args.quick and args.record is None):
+        return None
+    if args.record is not None:
+        return args.record
+    return RESULTS / f"benchmark-{dt.datetime.now(dt.UTC):%Y%m%d-%H%M%S}.json"
+
+
+def write_result(path: Path, cfg: BenchConfig, records: list[dict], argv: list[str]) -> Path:
+    """The benchmark's result record: its settings, summary rows and trials, with provenance."""
+    settings = {
+        "width": cfg.width,
+        "height": cfg.height,
+        "max_frames": cfg.max_frames,
+        "trials": cfg.trials,
+        "threads": cfg.threads,
+        "jobs": cfg.jobs,
+        "seed": cfg.seed,
+        "systems": list(cfg.systems),
+        "sequences": [spec_dict(s) for s in cfg.sequences],
+        "overrides": [list(o) for o in cfg.overrides],
+    }
+    record = make_record(
+        "benchmark",
+        shlex.join(["tools/benchmark.py", *argv]),
+        ROOT,
+        settings=settings,
+        rows=summarize(records),
+        records=records_json(records),
+    )
+    return write_record(path, record)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parse_args(argv)
     try:
         cfg = config_from(args)
@@ -143,6 +193,9 @@ def main(argv: list[str] | None = None) -> int:
             from mgslam.atomic import write_json
 
             write_json(args.json, records_json(records))
+        path = record_path(args)
+        if path is not None:
+            print(f"result record: {write_result(path, cfg, records, argv)}")
     except MgslamError as exc:
         print(f"benchmark: error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,140 @@
+"""Results on record: a measurement as a JSON file with the machine, commit and command behind it.
+
+A record (``docs/results/NAME.json`` in the repository) holds ``kind`` (``benchmark``: summary
+``rows`` as ``mgslam.bench.summary.summarize`` makes them, with the trials in ``records``;
+``table``: ready ``columns`` and ``rows`` of cells), ``command``, ``commit`` (and ``dirty``:
+uncommitted changes in the tracked files), ``date`` (UTC) and ``machine``. ``table_markdown``
+renders one or more records as the markdown table tools/readme_tables.py puts in the README.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mgslam.atomic import write_json
+from mgslam.bench.summary import format_table
+from mgslam.errors import MgslamError
+
+KINDS = ("benchmark", "table")
+
+
+def machine_info() -> dict[str, Any]:
+    """The CPU, core count, memory, OS and Python of this machine."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    memory_gib = None
+    try:
+        pages, size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
+        memory_gib = round(pages * size / 2**30, 1)
+    except (ValueError, OSError, AttributeError):
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "memory_gib": memory_gib,
+        "system": f"{platform.system()} {platform.release()}",
+        "python": platform.python_version(),
+    }
+
+
+def git_state(folder: str | Path) -> tuple[str | None, bool]:
+    """The commit checked out in ``folder`` and whether tracked files differ from it."""
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(
+                ["git", *args], cwd=folder, capture_output=True, text=True, timeout=30
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return commit, bool(status)
+
+
+def make_record(kind: str, command: str, repo: str | Path, **content: Any) -> dict[str, Any]:
+    """A record of ``kind`` made now on this machine from the checkout at ``repo``."""
+    if kind not in KINDS:
+        raise MgslamError(f"unknown result kind {kind!r} (known: {', '.join(KINDS)})")
+    commit, dirty = git_state(repo)
+    return {
+        "kind": kind,
+        "command": command,
+        "commit": commit,
+        "dirty": dirty,
+        "date": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "machine": machine_info(),
+        **content,
+    }
+
+
+def write_record(path: str | Path, record: dict[str, Any]) -> Path:
+    """Write ``record`` as JSON (atomically) and return its path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, record)
+    return path
+
+
+def read_record(path: str | Path) -> dict[str, Any]:
+    """A record file, checked for the fields every record has."""
+    path = Path(path)
+    try:
+        record = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise MgslamError("no such result file", path) from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise MgslamError(f"result file does not read: {exc}", path) from None
+    if not isinstance(record, dict):
+        raise MgslamError("not a result record (not a JSON object)", path)
+    missing = [k for k in ("kind", "command", "commit", "date", "machine") if k not in record]
+    if missing:
+        raise MgslamError(f"not a result record (missing {', '.join(missing)})", path)
+    if record["kind"] not in KINDS:
+        raise MgslamError(f"unknown result kind {record['kind']!r}", path)
+    return record
+
+
+def _cell(value: Any) -> str:
+    return "-" if value is None else str(value)
+
+
+def table_markdown(records: Sequence[dict[str, Any]]) -> str:
+    """One markdown table of the records' rows, in order (all of one kind; tables: one header)."""
+    kinds = {r["kind"] for r in records}
+    if len(kinds) != 1:
+        raise MgslamError(f"one table cannot mix result kinds {sorted(kinds)}")
+    if kinds == {"benchmark"}:
+        return format_table([row for r in records for row in r["rows"]])
+    columns = records[0]["columns"]
+    if any(r["columns"] != columns for r in records):
+        raise MgslamError("the records of one table must have the same columns")
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for r in records for row in r["rows"]]
+    return "\n".join(lines)
+
+
+def provenance(records: Sequence[dict[str, Any]], names: Sequence[str]) -> str:
+    """One line naming each record's file, commit, date and machine."""
+    parts = []
+    for name, r in zip(names, records, strict=True):
+        commit = (r.get("commit") or "unknown")[:10] + (" + changes" if r.get("dirty") else "")
+        machine = r.get("machine") or {}
+        where = f"{machine.get('cores', '?')}-core {machine.get('cpu', 'unknown CPU')}"
+        parts.append(f"`{name}` (commit {commit}, {r['date'][:10]}, {where})")
+    return "From " + "; ".join(parts) + "."
