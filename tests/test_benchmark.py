@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.bench.benchmark import (
     SequenceSpec,
@@ -22,7 +23,7 @@ from mgslam.errors import MgslamError
 from mgslam.trajectory import write_tum
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = SHARED_DATA
 
 
 @pytest.fixture(scope="module")

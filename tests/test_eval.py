@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from shared_data import SHARED_DATA
 
 from mgslam.errors import MgslamError
 from mgslam.eval.align import align, umeyama
@@ -19,9 +20,9 @@ from mgslam.eval.plot import plot_trajectories, top_view_axes
 from mgslam.geometry import make_pose, rot_to_quat
 from mgslam.trajectory import Trajectory, read_trajectory
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 needs_data = pytest.mark.skipif(
-    not DATA.is_dir(), reason=f"reference data folder {DATA} (../shared/data) is absent"
+    not DATA.is_dir(), reason=f"reference data folder {DATA} is absent (set MGSLAM_DATA)"
 )
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.config import load_config
 from mgslam.data.detect import DATASET_KINDS, detect_kind, open_sequence, preset_for
@@ -16,7 +17,7 @@ from mgslam.errors import MgslamError
 from mgslam.geometry import make_pose, quat_to_rot
 from mgslam.trajectory import Trajectory, write_kitti, write_tum
 
-REAL = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real"
+REAL = SHARED_DATA / "real"
 RAW_W, RAW_H = 124, 38  # KITTI's aspect ratio (1241x376), small
 FX, FY, CX, CY = 70.0, 71.0, 61.5, 18.5
 P0 = [FX, 0, CX, 0, 0, FY, CY, 0, 0, 0, 1, 0]
@@ -278,7 +279,7 @@ def test_count_mismatches_and_bad_times(tmp_path: Path) -> None:
 def test_real_kitti_clip() -> None:
     clip = REAL / "kitti_clip1"
     if not clip.is_dir():
-        pytest.skip(f"the real KITTI clip {clip} is absent (../shared/data/real)")
+        pytest.skip(f"the real KITTI clip {clip} is absent (set MGSLAM_DATA)")
     assert detect_kind(clip) == "kitti"
     reader = open_sequence(clip, width=1024, height=480)
     assert len(reader) == 51 and reader.images.name == "image_l"

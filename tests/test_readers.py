@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.camera import Intrinsics
 from mgslam.data.base import load_rgb
@@ -24,7 +25,7 @@ from mgslam.errors import MgslamError
 from mgslam.geometry import make_pose, quat_to_rot, rot_to_quat
 from mgslam.trajectory import Trajectory, write_tum
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = SHARED_DATA
 EUROC_MICRO = SHARED / "euroc_v101_micro"
 EUROC_GT = SHARED / "trajectories" / "euroc" / "V1_01_easy.txt"
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.backend import solvers
 from mgslam.backend.solvers import D, ISAM2Backend, X
@@ -20,7 +21,7 @@ from mgslam.factors.batches import BatchKind
 from mgslam.slam import run_slam
 from mgslam.trajectory import read_tum
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+REAL = SHARED_DATA / "real"
 RPY = REAL / "rgbd_dataset_freiburg1_rpy"
 
 
@@ -192,7 +193,7 @@ def test_pinned_reruns_with_loop_closure_are_identical_on_real_footage(tmp_path:
     """Loops are applied a fixed number of keyframes after the keyframe that found them, so the
     worker thread's timing cannot change a run."""
     if not RPY.is_dir():
-        pytest.skip(f"{RPY} is absent (the real development data lies beside the repository)")
+        pytest.skip(f"{RPY} is absent (the real development data of MGSLAM_DATA)")
     from mgslam.data.detect import open_sequence
 
     config = load_config(

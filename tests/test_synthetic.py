@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.camera import Intrinsics
 from mgslam.cli.main import main
@@ -30,7 +31,7 @@ from mgslam.errors import MgslamError
 from mgslam.geometry import invert_pose, look_at, rotation_angle
 from mgslam.trajectory import Trajectory, read_tum, write_tum
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = SHARED_DATA
 FR1_XYZ = SHARED / "trajectories" / "tum" / "freiburg1_xyz-groundtruth.txt"
 
 
@@ -202,7 +203,7 @@ def test_paths_stay_clear_of_walls_and_furniture() -> None:
 
 def test_path_from_a_tum_file_fits_the_room(tmp_path: Path) -> None:
     if not FR1_XYZ.is_file():
-        pytest.skip(f"reference trajectory {FR1_XYZ} is absent (no ../shared/data)")
+        pytest.skip(f"reference trajectory {FR1_XYZ} is absent (set MGSLAM_DATA)")
     traj = camera_path(FR1_XYZ, 60, 15.0, 0)
     assert len(traj) == 60 and np.allclose(traj.timestamps, np.arange(60) / 15.0)
     p = traj.positions

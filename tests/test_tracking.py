@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_data import SHARED_DATA
 
 from mgslam.backend.snapshot import load_snapshot
 from mgslam.config import load_config
@@ -17,7 +18,7 @@ from mgslam.eval.metrics import ate, rpe
 from mgslam.slam import run_slam
 from mgslam.trajectory import read_tum
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+SHARED = SHARED_DATA
 FRAMES = 30
 TRACKING_ONLY = {"loop": {"enabled": False}, "mapping": {"enabled": False}}
 # Bounds: 21 renders of these frames (as here, and with +-1 grey level on 2 % of the pixels, as
@@ -115,7 +116,7 @@ def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path
 def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
     root = SHARED / "euroc_v101_micro"
     if not root.is_dir():
-        pytest.skip(f"{root} is absent (../shared/data holds the real EuRoC snippet)")
+        pytest.skip(f"{root} is absent (the real EuRoC snippet of MGSLAM_DATA)")
     reader = open_sequence(root, width=320, height=240)
     config = load_config("euroc", overrides=[TRACKING_ONLY])
     result = run_slam(reader, config, tmp_path / "run", progress=False)

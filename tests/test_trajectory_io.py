@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 from scipy.spatial.transform import Rotation
+from shared_data import SHARED_DATA
 
 from mgslam.cli import main as cli_main
 from mgslam.errors import MgslamError
@@ -29,9 +30,9 @@ from mgslam.trajectory import (
     write_tum,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 needs_data = pytest.mark.skipif(
-    not DATA.is_dir(), reason=f"reference data folder {DATA} (../shared/data) is absent"
+    not DATA.is_dir(), reason=f"reference data folder {DATA} is absent (set MGSLAM_DATA)"
 )
 
 
