@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from mgslam.config import CONFIG_DIR, PRESETS, load_config
+from mgslam.frontend.patchnet import DEFAULT_WEIGHTS
 
 ROOT = Path(__file__).resolve().parents[1]
 REPO_CONFIGS = ROOT / "configs"
@@ -135,15 +136,19 @@ def test_installed_layout_loads_defaults_and_presets(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_wheel_holds_the_configs(tmp_path: Path) -> None:
+def test_wheel_holds_configs_factors_weights_and_runs(tmp_path: Path) -> None:
     if importlib.util.find_spec("setuptools") is None or importlib.util.find_spec("pip") is None:
         pytest.skip("pip and setuptools are needed to build the wheel without network")
     src = tmp_path / "src"
     src.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(ROOT / name, src / name)
-    for name in ("mgslam", "factors", "configs"):
+    for name in TOP_FOLDERS:
         shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__"))
+    weights = src / DEFAULT_WEIGHTS.parent.relative_to(ROOT)
+    if not any(weights.glob("*.pt")):
+        weights.mkdir(exist_ok=True)
+        (weights / DEFAULT_WEIGHTS.name).write_bytes(b"stand-in")
     wheels = tmp_path / "wheels"
     cmd = [sys.executable, "-m", "pip", "wheel", ".", "--no-deps", "--no-build-isolation"]
     out = subprocess.run(
@@ -164,6 +169,9 @@ def test_wheel_holds_the_configs(tmp_path: Path) -> None:
     for file in (ROOT / "factors").glob("*.py"):
         assert f"mgslam/factors/{file.name}" in names
     assert not any(n.startswith(("configs/", "factors/")) for n in names)
+    # the weights the package loads by default (a stand-in where the checkout ships none)
+    for file in weights.glob("*.pt"):
+        assert file.relative_to(src).as_posix() in names
     got = _load_all_presets(site, tmp_path)
     assert got["config_dir"] == str(site / "mgslam" / "configs")
     assert got["factors"] == str(site / "mgslam" / "factors" / "__init__.py")
