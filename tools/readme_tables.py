@@ -24,7 +24,8 @@ from mgslam.bench.record import provenance, read_record, table_markdown
 from mgslam.errors import MgslamError
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCK = re.compile(r"(<!-- results: ([^>]*?) -->\n)(.*?)(<!-- /results -->)", re.S)
+# markers are whole lines (a marker quoted inside a sentence is no block)
+BLOCK = re.compile(r"^(<!-- results: ([^>\n]*?) -->\n)(.*?)^(<!-- /results -->)$", re.S | re.M)
 
 
 def render(text: str, root: Path) -> str:

@@ -26,7 +26,7 @@ KINDS = ("benchmark", "table")
 
 
 def machine_info() -> dict[str, Any]:
-    """The CPU, core count, memory, OS and Python of this machine."""
+    """The CPU, core count, load (1, 5, 15 min), memory, OS and Python of this machine."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -41,9 +41,14 @@ def machine_info() -> dict[str, Any]:
         memory_gib = round(pages * size / 2**30, 1)
     except (ValueError, OSError, AttributeError):
         pass
+    try:  # other work on the machine slows every speed figure
+        load = [round(v, 2) for v in os.getloadavg()]
+    except (OSError, AttributeError):
+        load = None
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),
+        "load_average": load,
         "memory_gib": memory_gib,
         "system": f"{platform.system()} {platform.release()}",
         "python": platform.python_version(),
@@ -136,5 +141,7 @@ def provenance(records: Sequence[dict[str, Any]], names: Sequence[str]) -> str:
         commit = (r.get("commit") or "unknown")[:10] + (" + changes" if r.get("dirty") else "")
         machine = r.get("machine") or {}
         where = f"{machine.get('cores', '?')}-core {machine.get('cpu', 'unknown CPU')}"
+        if machine.get("load_average"):
+            where += f", load {machine['load_average'][0]:g}"
         parts.append(f"`{name}` (commit {commit}, {r['date'][:10]}, {where})")
     return "From " + "; ".join(parts) + "."
