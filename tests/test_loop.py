@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import time
+import socket
 
 import cv2
 import numpy as np
@@ -216,12 +216,19 @@ def test_fallback_is_fast_and_says_so(tmp_path, monkeypatch, views, lap, capsys)
     from huggingface_hub import constants
 
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    attempts: list[object] = []
+
+    def no_network(sock: socket.socket, address: object) -> None:
+        attempts.append(address)
+        raise OSError("this test allows no network connection")
+
+    # fast means it never waits on the network: no connection is even tried
+    monkeypatch.setattr(socket.socket, "connect", no_network)
     messages: list[str] = []
-    started = time.perf_counter()
     embedder = make_embedder(
         _loop_config(descriptor="clip"), messages.append, cache_dir=str(tmp_path)
     )
-    assert time.perf_counter() - started < 5.0
+    assert attempts == []
     assert isinstance(embedder, GradientDescriptor)
     assert len(messages) == 1 and "\n" not in messages[0]
     assert "not cached" in messages[0] and FALLBACK_DESCRIPTOR in messages[0]

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
-import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import torch
 
 from mgslam.camera import Intrinsics
 from mgslam.config import load_config
+from mgslam.mapping import mapper as mapper_module
 from mgslam.mapping.gaussians import GaussianMap
 from mgslam.mapping.mapper import Mapper, render_snapshot
 from mgslam.mapping.ply import read_ply
@@ -193,7 +195,9 @@ def test_render_sampler_falls_back_without_a_map() -> None:
     assert calls == [2] and sampler.guided == 0
 
 
-def test_mapper_trains_from_patches_and_samples_where_it_is_worst(sequence: Path) -> None:
+def test_mapper_trains_from_patches_and_samples_where_it_is_worst(
+    sequence: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     frames = _frames(sequence)
     mapper = Mapper(_config(), frames[0].intrinsics, threaded=True)
     rng = np.random.default_rng(0)
@@ -211,10 +215,15 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(sequence: Path
     assert s["keyframes"] == 3 and s["gaussians"] > 500 and s["window_updates"] >= 1
     assert s["final_steps"] == 15 and s["keyframe_psnr"] > 18.0
     # a refinement budget in seconds: it stops on time, coarse phase then full resolution
+    # (on a clock of its own that a step moves 0.1 s on: the bound holds on any machine)
     before = mapper.stats.final_steps
-    t = time.perf_counter()
+    clock = itertools.count()
+    monkeypatch.setattr(
+        mapper_module, "time", SimpleNamespace(perf_counter=lambda: next(clock) / 10)
+    )
     mapper.refine(0, seconds=1.0)
-    assert time.perf_counter() - t < 5.0 and mapper.stats.final_steps > before
+    monkeypatch.undo()
+    assert 0 < mapper.stats.final_steps - before <= 10
     # a frame it never saw renders close to the image
     out = render_snapshot(mapper.snapshot(), frames[4].gt_pose, frames[4].intrinsics)
     from mgslam.mapping.losses import psnr
