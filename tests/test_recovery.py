@@ -216,3 +216,8 @@ def test_pinned_reruns_with_loop_closure_are_identical_on_real_footage(tmp_path:
     assert loops[0] > 0, "the clip closed no loop: the check would not cover loop closure"
     assert loops[0] == loops[1]
     assert texts[0] == texts[1]
+    # and the run it repeats tracks: every frame posed, few lost, a real ATE bound
+    summary = result.summary
+    assert summary["frames"] == summary["frames_with_pose"] == 150
+    assert len(summary["lost_frames"]) <= 10  # measured 2 (113-114)
+    assert summary["ate"]["matched"] == 150 and summary["ate"]["ate.rmse"] < 0.06  # 0.025 m

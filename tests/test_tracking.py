@@ -113,7 +113,7 @@ def test_isam2_and_batch_agree(isam2_run, loop_frames: FrameList, tmp_path: Path
     print(f"ATE batch {a:.5f} m, isam2 {b:.5f} m, gap {gap:.5f} m")
 
 
-def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
+def test_euroc_still_camera_waits_for_parallax(tmp_path: Path) -> None:
     root = SHARED / "euroc_v101_micro"
     if not root.is_dir():
         pytest.skip(f"{root} is absent (the real EuRoC snippet of MGSLAM_DATA)")
@@ -122,12 +122,12 @@ def test_euroc_still_camera_does_not_diverge(tmp_path: Path) -> None:
     result = run_slam(reader, config, tmp_path / "run", progress=False)
     summary = result.summary
     assert summary["frames"] == 95
-    # 1.5 cm of motion: either it waits for parallax, or every pose it writes is finite and small
-    assert np.all(np.isfinite(result.trajectory.poses))
-    if summary["initialized"]:
-        assert np.abs(result.trajectory.positions).max() < 100.0
-    else:
-        assert len(summary["lost_frames"]) == 95
+    # 1.5 cm of motion at room distance gives far less flow than init_min_parallax: the tracker
+    # must wait for parallax rather than build a map from noise, so it writes no pose and lists
+    # every frame as lost (a run that initialized here would have invented its motion)
+    assert config["frontend"]["init_min_parallax"] >= 4.0
+    assert not summary["initialized"] and summary["frames_with_pose"] == 0
+    assert summary["lost_frames"] == list(range(95)) and len(result.trajectory) == 0
 
 
 def test_patch_positions_replace_and_find() -> None:
