@@ -18,7 +18,8 @@ import exact_room
 import numpy as np
 import pytest
 
-from mgslam.bench.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
+from mgslam.bench.orb_vo import orb_vo
+from mgslam.bench.peers import colmap_mapping, peer_ate, select_keyframes
 from mgslam.errors import MgslamError
 from mgslam.eval.metrics import ate, rpe
 from mgslam.geometry import invert_pose

@@ -248,7 +248,8 @@ def _run_ours(spec: TrialSpec) -> dict[str, Any]:
 
 
 def _run_peer(spec: TrialSpec) -> dict[str, Any]:
-    from mgslam.bench.peers import colmap_mapping, orb_vo, peer_ate, select_keyframes
+    from mgslam.bench.orb_vo import orb_vo
+    from mgslam.bench.peers import colmap_mapping, peer_ate, select_keyframes
 
     frames, gt = _frames(spec)
     if spec.system == "orb-vo":
