@@ -1,16 +1,71 @@
-"""Parts of the pipeline built from their config sections, above the layers they combine.
+"""The one place that builds the pipeline from a config, above the layers it combines.
 
-The frontend's samplers know nothing of the map; the render-guided one lives in the mapping
-layer, so the choice between them is made here, above both.
+``build_pipeline`` makes the backend, the tracker (with its patch flow and sampler), the mapper
+and the loop closer and wires the keyframe listeners; ``mgslam.slam.run_slam`` runs it. The
+frontend's samplers know nothing of the map: the render-guided one lives in the mapping layer,
+so the choice between them (``make_sampler``) is made here, above both.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
+from mgslam.backend.solvers import GraphBackend, make_backend
+from mgslam.camera import Intrinsics
 from mgslam.errors import MgslamError
+from mgslam.frontend.flow import make_flow
 from mgslam.frontend.sampler import PatchSampler, RandomSampler
+from mgslam.frontend.tracker import KeyframeListener, Tracker
 from mgslam.mapping.render_sampler import RenderGuidedSampler
+
+
+@dataclass
+class Pipeline:
+    """The parts of one run: ``mapper`` and ``closer`` are None where the config turns them off."""
+
+    backend: GraphBackend
+    tracker: Tracker
+    mapper: Any = None  # mgslam.mapping.mapper.Mapper (imported only where mapping is on)
+    closer: Any = None  # mgslam.loop.closer.LoopCloser (likewise for loop closure)
+
+
+def build_pipeline(
+    config: Mapping[str, Any],
+    intrinsics: Intrinsics,
+    listeners: Sequence[KeyframeListener] = (),
+) -> Pipeline:
+    """The configured backend, tracker, mapper and loop closer; keyframes go to the mapper, the
+    closer, then ``listeners``."""
+    front, back, seed = config["frontend"], config["backend"], config["run"]["seed"]
+    backend = make_backend(back["kind"], back)
+    mapper = None
+    if config["mapping"]["enabled"]:
+        from mgslam.mapping.mapper import Mapper
+
+        mapper = Mapper(config["mapping"], intrinsics, seed=seed)
+    tracker = Tracker(
+        front,
+        intrinsics,
+        backend,
+        make_flow(config["flow"]),
+        make_sampler(front["sampler"], front["border"], seed, mapper),
+        huber=back["huber"],
+        depth_prior_rel=back["depth_prior_sigma"],
+        pose_prior_sigma=back["pose_prior_sigma"],
+        scale_prior_sigma=back["scale_prior_sigma"],
+    )
+    if mapper is not None:
+        tracker.keyframe_listeners.append(mapper.listener)
+    closer = None
+    if config["loop"]["enabled"]:
+        from mgslam.loop.closer import LoopCloser
+
+        closer = LoopCloser(config["loop"], intrinsics)
+        tracker.keyframe_listeners.append(closer.on_keyframe)
+    tracker.keyframe_listeners.extend(listeners)
+    return Pipeline(backend, tracker, mapper, closer)
 
 
 def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> PatchSampler:

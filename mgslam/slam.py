@@ -17,14 +17,12 @@ from tqdm import tqdm
 
 from mgslam.atomic import write_json
 from mgslam.backend.snapshot import save_snapshot
-from mgslam.backend.solvers import make_backend
 from mgslam.config import Config
 from mgslam.data.base import SequenceReader, select_frames
 from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
-from mgslam.frontend.flow import make_flow
 from mgslam.frontend.tracker import KeyframeListener, Tracker
-from mgslam.pipeline import make_sampler
+from mgslam.pipeline import Pipeline, build_pipeline
 from mgslam.trajectory import Trajectory, write_tum
 
 CHECKPOINT_FRAMES = 100  # the trajectory so far is rewritten every this many frames
@@ -61,122 +59,176 @@ def run_slam(
     are called with every confirmed keyframe (a live viewer, for example).
     """
     out_dir.mkdir(parents=True, exist_ok=True)
-    data, front, back = config["data"], config["frontend"], config["backend"]
-    backend = make_backend(back["kind"], back)
-    mapper = None
-    if config["mapping"]["enabled"]:
-        from mgslam.mapping.mapper import Mapper
-
-        mapper = Mapper(config["mapping"], reader.intrinsics, seed=config["run"]["seed"])
-    tracker = Tracker(
-        front,
-        reader.intrinsics,
-        backend,
-        make_flow(config["flow"]),
-        make_sampler(front["sampler"], front["border"], config["run"]["seed"], mapper),
-        huber=back["huber"],
-        depth_prior_rel=back["depth_prior_sigma"],
-        pose_prior_sigma=back["pose_prior_sigma"],
-        scale_prior_sigma=back["scale_prior_sigma"],
-    )
-    if mapper is not None:
-        tracker.keyframe_listeners.append(mapper.listener)
-    closer = None
-    if config["loop"]["enabled"]:
-        from mgslam.loop.closer import LoopCloser
-
-        closer = LoopCloser(config["loop"], reader.intrinsics)
-        tracker.keyframe_listeners.append(closer.on_keyframe)
-    tracker.keyframe_listeners.extend(listeners)
+    data = config["data"]
+    parts = build_pipeline(config, reader.intrinsics, listeners)
+    tracker = parts.tracker
     _pin_threads_and_seed(config["run"]["threads"], config["run"]["seed"])
-    total = len(reader)
-    expected = len(range(0, total, max(data["stride"], 1)))
+    expected = len(range(0, len(reader), max(data["stride"], 1)))
     if data["max_frames"]:
         expected = min(expected, data["max_frames"])
     frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
     # reading ahead waits while the patch flow runs on both cores (measured, 200 frames: 4 to 5 %
     # more frames/s on fr1/xyz and the loop room; the coarse alignment 3.8 against 5.4 ms)
     tracker.on_flow_done = frames.release
-    started = time.perf_counter()
-    read_time = 0.0
-    processed = 0
-    bar = tqdm(total=expected, unit="frame", desc="tracking", disable=not progress, file=sys.stderr)
-    interrupted = False
+    run = _track_frames(tracker, frames, out_dir, expected, progress)
+    _finish_tracking(parts, run.failure)
+    elapsed = time.perf_counter() - run.started
+    if run.processed == 0:
+        raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
+    mapping = None
+    if parts.mapper is not None:
+        from mgslam.mapping.mapper import finish_map
+
+        mapping = finish_map(
+            parts.mapper, tracker, out_dir, refine=not run.interrupted, progress=progress
+        )
+    trajectory, keyframes = _final_trajectories(tracker)
+    if not tracker.initialized and run.failure is None:
+        print(
+            f"warning: tracking never initialized in {run.processed} frames: the camera did not "
+            f"move enough (median parallax below {config['frontend']['init_min_parallax']} px); "
+            "no poses written",
+            file=sys.stderr,
+        )
+    write_tum(out_dir / "trajectory.tum", trajectory)
+    write_tum(out_dir / "keyframes.tum", keyframes)
+    save_snapshot(out_dir / "graph.npz", tracker)
+    summary = _summary(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
+    summary["input"] = _input_record(reader, data, source)
+    if mapping is not None:
+        summary["mapping"] = mapping
+    gt = reader.ground_truth()
+    if gt is not None and len(trajectory) >= 3:
+        summary["ate"] = _evaluate(gt, trajectory, out_dir)
+    if parts.closer is not None:
+        summary.update(_loop_outputs(parts, out_dir))
+    summary["lost_segments"] = _segments(summary["lost_frames"])
+    if tracker.initialized and summary["lost_frames"] and run.failure is None:
+        spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in summary["lost_segments"])
+        print(
+            f"warning: tracking lost in {len(summary['lost_frames'])} frames ({spans}): their "
+            "poses follow the motion model until tracking resumes",
+            file=sys.stderr,
+        )
+    if run.failure is not None:
+        summary["error"] = f"{type(run.failure).__name__}: {run.failure}"
+    write_json(out_dir / "summary.json", summary)
+    if run.failure is not None:
+        raise run.failure
+    if run.interrupted:
+        raise KeyboardInterrupt
+    return RunResult(out_dir, trajectory, keyframes, summary)
+
+
+def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
+    """The tracker's last window, then the loop closer's last loops (none after an error)."""
+    tracker = parts.tracker
+    if tracker.initialized:
+        tracker.finish()
+    if parts.closer is not None:
+        if failure is None:  # the last loops, then poses
+            parts.closer.finish(tracker if tracker.initialized else None)
+        else:  # no more optimization after an error: the outputs keep what was tracked
+            parts.closer.close()
+
+
+def _loop_outputs(parts: Pipeline, out_dir: Path) -> dict[str, Any]:
+    """Write the keyframe index; the loops and detection figures for the summary."""
+    from mgslam.loop.index import INDEX_NAME
+
+    tracker = parts.tracker
+    parts.closer.write_index(out_dir / INDEX_NAME, tracker if tracker.initialized else None)
+    return {"loops": parts.closer.loops, "loop_detection": parts.closer.stats()}
+
+
+@dataclass
+class _Tracking:
+    """How the frame loop went: frames tracked, time spent reading, how it ended."""
+
+    started: float
+    processed: int = 0
+    read_time: float = 0.0
+    interrupted: bool = False
     failure: Exception | None = None
+
+
+def _track_frames(
+    tracker: Tracker, frames: Prefetcher, out_dir: Path, expected: int, progress: bool
+) -> _Tracking:
+    """Feed ``frames`` to ``tracker`` until they end, Ctrl-C, or an error (kept, not raised)."""
+    run = _Tracking(started=time.perf_counter())
+    bar = tqdm(total=expected, unit="frame", desc="tracking", disable=not progress, file=sys.stderr)
     stop = _DeferredInterrupt()
     try:
         while not stop.requested:
             t = time.perf_counter()
             frames.hold()
             frame = next(frames, None)
-            read_time += time.perf_counter() - t
+            run.read_time += time.perf_counter() - t
             if frame is None:
                 break
             tracker.process(frame)
             frames.release()
-            processed += 1
+            run.processed += 1
             bar.update(1)
-            if processed % CHECKPOINT_FRAMES == 0:
+            if run.processed % CHECKPOINT_FRAMES == 0:
                 _checkpoint(tracker, out_dir)
-            if processed % 10 == 0:
+            if run.processed % 10 == 0:
                 bar.set_postfix(
                     kf=len(tracker.keyframes),
-                    fps=f"{processed / (time.perf_counter() - started):.1f}",
+                    fps=f"{run.processed / (time.perf_counter() - run.started):.1f}",
                 )
-        interrupted = stop.requested
+        run.interrupted = stop.requested
     except KeyboardInterrupt:
-        interrupted = True
+        run.interrupted = True
     except Exception as exc:  # a bad frame mid-run (or a bug): write what was tracked, then fail
-        interrupted = True
-        failure = exc
+        run.interrupted = True
+        run.failure = exc
     finally:
         frames.close()
         stop.restore()
         bar.close()
-    if tracker.initialized:
-        tracker.finish()
-    if closer is not None:
-        if failure is None:
-            closer.finish(tracker if tracker.initialized else None)  # the last loops, then poses
-        else:  # no more optimization after an error: the outputs keep what was tracked
-            closer.close()
-    elapsed = time.perf_counter() - started
-    if processed == 0:
-        raise failure or MgslamError("empty sequence: no frames to track", reader.root)
-    mapping = None
-    if mapper is not None:
-        from mgslam.mapping.mapper import finish_map
+    return run
 
-        mapping = finish_map(mapper, tracker, out_dir, refine=not interrupted, progress=progress)
-    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
-    if tracker.initialized:
-        trajectory, keyframes = tracker.trajectory(), tracker.keyframe_trajectory()
-        trajectory, not_finite = _finite_poses(trajectory, tracker)
-        keyframes = _finite_poses(keyframes)[0]
-        tracker.stats.lost.extend(f for f in not_finite if f not in tracker.stats.lost)
-    else:
-        trajectory = keyframes = empty
-    if not tracker.initialized and failure is None:
-        print(
-            f"warning: tracking never initialized in {processed} frames: the camera did not move "
-            f"enough (median parallax below {front['init_min_parallax']} px); no poses written",
-            file=sys.stderr,
-        )
-    write_tum(out_dir / "trajectory.tum", trajectory)
-    write_tum(out_dir / "keyframes.tum", keyframes)
-    save_snapshot(out_dir / "graph.npz", tracker)
+
+def _final_trajectories(tracker: Tracker) -> tuple[Trajectory, Trajectory]:
+    """Every frame's and the keyframes' finite poses (none before initialization).
+
+    Frames whose pose is not finite are dropped and counted as lost.
+    """
+    if not tracker.initialized:
+        empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+        return empty, empty
+    trajectory, keyframes = tracker.trajectory(), tracker.keyframe_trajectory()
+    trajectory, not_finite = _finite_poses(trajectory, tracker)
+    keyframes = _finite_poses(keyframes)[0]
+    tracker.stats.lost.extend(f for f in not_finite if f not in tracker.stats.lost)
+    return trajectory, keyframes
+
+
+def _summary(
+    reader: SequenceReader,
+    config: Config,
+    parts: Pipeline,
+    run: _Tracking,
+    elapsed: float,
+    posed: int,
+    keyframes: int,
+) -> dict[str, Any]:
+    """The run's summary.json figures (input, mapping, ATE and loops are added after)."""
+    tracker, backend = parts.tracker, parts.backend
     timings = dict(tracker.stats.timings)
-    timings["read"] = read_time
+    timings["read"] = run.read_time
     updates = [s.seconds for s in backend.history]
-    summary: dict[str, Any] = {
+    return {
         "sequence": reader.name,
         "dataset": reader.kind,
-        "backend": back["kind"],
+        "backend": config["backend"]["kind"],
         "flow": config["flow"]["kind"],
-        "frames": processed,
+        "frames": run.processed,
         "initialized": tracker.initialized,
-        "frames_with_pose": len(trajectory),
-        "keyframes": len(keyframes),
+        "frames_with_pose": posed,
+        "keyframes": keyframes,
         "lost_frames": tracker.stats.lost
         if tracker.initialized
         else sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records}),
@@ -184,7 +236,7 @@ def run_slam(
         "segment_depths": tracker.stats.segment_depths,
         "relocated_frames": tracker.stats.relocated,
         "joins": tracker.stats.joins,
-        "interrupted": interrupted,
+        "interrupted": run.interrupted,
         "skipped_frames": list(getattr(reader, "skipped", [])),
         "variables": backend.num_variables(),
         "factors": backend.num_factors(),
@@ -192,7 +244,7 @@ def run_slam(
         "solver_recoveries": backend.recoveries,
         "loops": [],
         "time_s": elapsed,
-        "fps": processed / elapsed if elapsed > 0 else 0.0,
+        "fps": run.processed / elapsed if elapsed > 0 else 0.0,
         "time_per_stage_s": timings,
         "backend_update_ms": {
             "median": float(np.median(updates) * 1e3) if updates else 0.0,
@@ -202,7 +254,13 @@ def run_slam(
         "peak_memory_mb": peak_memory_mb(),
         "config": config.to_dict(),
     }
-    summary["input"] = {
+
+
+def _input_record(
+    reader: SequenceReader, data: Any, source: dict[str, Any] | None
+) -> dict[str, Any]:
+    """What ``mgslam render`` and ``eval-map`` need to open the frames again."""
+    return {
         "path": str(Path(reader.root).resolve()),
         "kind": reader.kind,
         "width": reader.intrinsics.width,
@@ -212,33 +270,6 @@ def run_slam(
         "intrinsics": reader.intrinsics.vector.tolist(),
         **(source or {}),
     }
-    if mapping is not None:
-        summary["mapping"] = mapping
-    gt = reader.ground_truth()
-    if gt is not None and len(trajectory) >= 3:
-        summary["ate"] = _evaluate(gt, trajectory, out_dir)
-    if closer is not None:
-        from mgslam.loop.index import INDEX_NAME
-
-        closer.write_index(out_dir / INDEX_NAME, tracker if tracker.initialized else None)
-        summary["loops"] = closer.loops
-        summary["loop_detection"] = closer.stats()
-    summary["lost_segments"] = _segments(summary["lost_frames"])
-    if tracker.initialized and summary["lost_frames"] and failure is None:
-        spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in summary["lost_segments"])
-        print(
-            f"warning: tracking lost in {len(summary['lost_frames'])} frames ({spans}): their "
-            "poses follow the motion model until tracking resumes",
-            file=sys.stderr,
-        )
-    if failure is not None:
-        summary["error"] = f"{type(failure).__name__}: {failure}"
-    write_json(out_dir / "summary.json", summary)
-    if failure is not None:
-        raise failure
-    if interrupted:
-        raise KeyboardInterrupt
-    return RunResult(out_dir, trajectory, keyframes, summary)
 
 
 def _pin_threads_and_seed(threads: int, seed: int) -> None:
