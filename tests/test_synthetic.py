@@ -26,7 +26,8 @@ from mgslam.data.synthetic import (
     sequence_complete,
     synthetic_intrinsics,
 )
-from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, camera_rays
+from mgslam.data.synthetic_render import camera_rays
+from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN
 from mgslam.errors import MgslamError
 from mgslam.geometry import invert_pose, look_at, rotation_angle
 from mgslam.trajectory import Trajectory, read_tum, write_tum

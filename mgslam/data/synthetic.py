@@ -23,13 +23,9 @@ from tqdm import tqdm
 
 from mgslam.atomic import write_json
 from mgslam.camera import Intrinsics
-from mgslam.data.synthetic_scene import (
-    ROOM_MAX,
-    ROOM_MIN,
-    SyntheticScene,
-    build_scene,
-    render_view,
-)
+from mgslam.data.synthetic_render import render_view
+from mgslam.data.synthetic_room import build_scene
+from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, SyntheticScene
 from mgslam.errors import MgslamError
 from mgslam.geometry import look_at
 from mgslam.trajectory import Trajectory, read_trajectory, write_tum
