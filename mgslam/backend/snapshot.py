@@ -37,7 +37,7 @@ Pair-factor measurements (window, frozen and loop batches; one row per patch-to-
 - ``edge_batch``, ``edge_host``, ``edge_target``, ``edge_patch`` (E,); ``edge_flow`` (E, 2) flow
   targets; ``edge_guess`` (E, 2) the reprojections the flow started from; ``edge_weight`` (E,)
   confidences; ``edge_kind`` (E,) the batch's kind code. A batch's edges make one
-  ``factors.make_pair_factor`` over ``factors.PairEdges`` (patch slots and centres, ``calib``,
+  ``mgslam.factors.make_pair_factor`` over ``PairEdges`` (patch slots and centres, ``calib``,
   ``huber``).
 
 Prior factors (prior batches: 'gauge', depth priors 'p{frame}', anchors 'anchor{k}')
@@ -47,8 +47,8 @@ Prior factors (prior batches: 'gauge', depth priors 'p{frame}', anchors 'anchor{
   ``prior_depth_sigma`` (Q,): one row per element of a diagonal ``gtsam.PriorFactorVector`` on
   an inverse-depth vector ``D(frame)``
 - ``prior_distance_batch`` (S,), ``prior_distance_frames`` (S, 2), ``prior_distance_value``,
-  ``prior_distance_sigma`` (S,): ``factors.gauge.make_distance_factor`` (the scale gauge); the
-  distance is recovered from the factor's error at the stored values
+  ``prior_distance_sigma`` (S,): ``mgslam.factors.gauge.make_distance_factor`` (the scale
+  gauge); the distance is recovered from the factor's error at the stored values
 
 Backend updates (``backend.history``, one row per update)
 - ``update_seconds``, ``update_factors_added``, ``update_factors_removed``,
