@@ -68,6 +68,11 @@ def _f(**check: Any) -> Any:
     return field(metadata={"check": Check(**check)})
 
 
+def _pending(default: Any, **check: Any) -> Any:
+    """A field for a key on its way into default.yaml: ``default`` until the YAML holds it."""
+    return field(default=default, metadata={"check": Check(**check), "pending": True})
+
+
 POSITIVE = {"lo": 0.0, "strict": True}
 FRACTION = {"lo": 0.0, "hi": 1.0}
 
@@ -82,7 +87,7 @@ class DataConfig:
     max_frames: int = _f(lo=0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FrontendConfig:
     """The patch graph and tracker (``removal_window`` is read by nothing yet)."""
 
@@ -92,6 +97,7 @@ class FrontendConfig:
     removal_window: int = _f(lo=1)
     patch_lifetime: int = _f(lo=1)
     keyframe_threshold: float = _f(lo=0)
+    keyframe_rotation_weight: float = _pending(1.0, **FRACTION)
     motion_damping: float = _f(**FRACTION)
     init_frames: int = _f(lo=2)
     init_min_parallax: float = _f(lo=0)
@@ -244,7 +250,7 @@ class Config(dict):
         """The configuration as one dataclass per section (every key of every section)."""
         sections = {}
         for name, cls in SECTIONS.items():
-            values = copy.deepcopy(dict(self[name]))
+            values = copy.deepcopy(dict(self[name]))  # a pending key absent: its default
             try:
                 sections[name] = cls(**values)
             except TypeError as exc:  # a key of default.yaml that the dataclass lacks, or back

@@ -22,7 +22,11 @@ def test_dataclasses_cover_every_key_of_default_yaml() -> None:
     assert list(SECTIONS) == list(DEFAULTS) == [f.name for f in dataclasses.fields(Settings)]
     for section, cls in SECTIONS.items():
         fields = {f.name: f for f in dataclasses.fields(cls)}
-        assert list(fields) == list(DEFAULTS[section]), f"{cls.__name__} vs default.yaml {section}"
+        # keys on their way into default.yaml (``pending``) may be absent from it for a while
+        yaml_order = [k for k in fields if k in DEFAULTS[section]]
+        assert yaml_order == list(DEFAULTS[section]), f"{cls.__name__} vs default.yaml {section}"
+        absent = [k for k in fields if k not in DEFAULTS[section]]
+        assert all(fields[k].metadata.get("pending") for k in absent), (section, absent)
         hints = typing.get_type_hints(cls)
         for key, value in DEFAULTS[section].items():
             want = hints[key]
@@ -33,7 +37,8 @@ def test_dataclasses_cover_every_key_of_default_yaml() -> None:
 def test_every_preset_is_in_range_and_typed(preset: str) -> None:
     settings = load_config(preset).typed()
     assert settings.data.width >= 16 and settings.frontend.patch_lifetime >= 1
-    assert dataclasses.asdict(settings) == load_config(preset).to_dict()
+    typed, merged = dataclasses.asdict(settings), load_config(preset).to_dict()
+    assert {k: {n: typed[k][n] for n in merged[k]} for k in merged} == merged
 
 
 def test_check_messages() -> None:
