@@ -1,6 +1,6 @@
 """Reliability: bad input to every command, a corrupt frame, tracking failures, crash safety,
-reproducibility. The cases live in tools/robustness.py (which also prints them as a table); each
-is one test here.
+reproducibility. The cases live in tests/reliability_cases.py (tools/robustness.py prints them
+as a table); each is one test here.
 
 Existing tests that cover a case at the library level (kept, not repeated; the CLI tests below add
 the command-line contract: exit status 2 and exactly one stderr line naming the file):
@@ -26,28 +26,13 @@ the command-line contract: exit status 2 and exactly one stderr line naming the 
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "robustness.py"
-
-
-def _load_tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("mgslam_robustness_tool", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-rb = _load_tool()
+import reliability_cases as rb
 
 
 @pytest.fixture(scope="module")
