@@ -102,77 +102,102 @@ def colmap_mapping(
     root = Path(tempfile.mkdtemp(prefix="mgslam-colmap-")) if own else Path(work_dir)
     try:
         images = root / "images"
-        images.mkdir(parents=True, exist_ok=True)
-        names: dict[str, float] = {}
-        for frame in frames:
-            name = f"{frame.index:06d}.png"
-            image = frame.image[:, :, ::-1] if frame.image.ndim == 3 else frame.image
-            if not cv2.imwrite(str(images / name), image):
-                raise MgslamError("cannot write image", images / name)
-            names[name] = frame.timestamp
+        names = _write_images(frames, images)
         database = root / "database.db"
         if database.exists():
             database.unlink()
         sparse = root / "sparse"
         sparse.mkdir(exist_ok=True)
-        threads = max(int(threads), 1)
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "PINHOLE"
-        reader.camera_params = f"{k.fx},{k.fy},{k.cx},{k.cy}"
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.use_gpu = False
-        extraction.num_threads = threads
-        extraction.sift.max_num_features = int(max_features)
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.use_gpu = False
-        matching.num_threads = threads
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(overlap)
-        pairing.loop_detection = False
-        pairing.num_threads = threads
-        mapping = pycolmap.IncrementalPipelineOptions()
-        mapping.num_threads = threads
-        mapping.random_seed = int(seed)
-        mapping.ba_refine_focal_length = False
-        mapping.ba_refine_principal_point = False
-        mapping.ba_refine_extra_params = False
-        mapping.min_model_size = 3
+        options = _colmap_options(k, max(int(threads), 1), seed, max_features, overlap)
         started = time.perf_counter()
         pycolmap.extract_features(
             database,
             images,
             image_names=sorted(names),
             camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
+            reader_options=options["reader"],
+            extraction_options=options["extraction"],
             device=pycolmap.Device.cpu,
         )
         pycolmap.match_sequential(
             database,
-            matching_options=matching,
-            pairing_options=pairing,
+            matching_options=options["matching"],
+            pairing_options=options["pairing"],
             device=pycolmap.Device.cpu,
         )
-        models = pycolmap.incremental_mapping(database, images, sparse, mapping)
+        models = pycolmap.incremental_mapping(database, images, sparse, options["mapping"])
         seconds = time.perf_counter() - started
-        poses: dict[str, np.ndarray] = {}
-        if models:
-            best = max(models.values(), key=lambda m: m.num_reg_images())
-            for image in best.images.values():
-                if image.has_pose:
-                    t_cw = np.eye(4)
-                    t_cw[:3] = image.cam_from_world().matrix()
-                    poses[image.name] = invert_pose(t_cw)
-        order = sorted(poses, key=lambda n: names[n])
-        traj = Trajectory(
-            np.array([names[n] for n in order]),
-            np.array([poses[n] for n in order]).reshape(-1, 4, 4),
-        )
-        stats = {"models": len(models)}
-        return PeerResult("colmap", traj, seconds, len(frames), stats)
+        traj = _largest_model_trajectory(models, names)
+        return PeerResult("colmap", traj, seconds, len(frames), {"models": len(models)})
     finally:
         if own:
             shutil.rmtree(root, ignore_errors=True)
+
+
+def _write_images(frames: list[Frame], images: Path) -> dict[str, float]:
+    """The frames as PNG files in ``images``: file name -> timestamp."""
+    images.mkdir(parents=True, exist_ok=True)
+    names: dict[str, float] = {}
+    for frame in frames:
+        name = f"{frame.index:06d}.png"
+        image = frame.image[:, :, ::-1] if frame.image.ndim == 3 else frame.image
+        if not cv2.imwrite(str(images / name), image):
+            raise MgslamError("cannot write image", images / name)
+        names[name] = frame.timestamp
+    return names
+
+
+def _colmap_options(
+    k: Intrinsics, threads: int, seed: int, max_features: int, overlap: int
+) -> dict[str, Any]:
+    """pycolmap's reader, extraction, matching, pairing and mapping options (CPU, fixed K)."""
+    import pycolmap
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    reader.camera_params = f"{k.fx},{k.fy},{k.cx},{k.cy}"
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.use_gpu = False
+    extraction.num_threads = threads
+    extraction.sift.max_num_features = int(max_features)
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.use_gpu = False
+    matching.num_threads = threads
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = int(overlap)
+    pairing.loop_detection = False
+    pairing.num_threads = threads
+    mapping = pycolmap.IncrementalPipelineOptions()
+    mapping.num_threads = threads
+    mapping.random_seed = int(seed)
+    mapping.ba_refine_focal_length = False
+    mapping.ba_refine_principal_point = False
+    mapping.ba_refine_extra_params = False
+    mapping.min_model_size = 3
+    return {
+        "reader": reader,
+        "extraction": extraction,
+        "matching": matching,
+        "pairing": pairing,
+        "mapping": mapping,
+    }
+
+
+def _largest_model_trajectory(models: dict[Any, Any], names: dict[str, float]) -> Trajectory:
+    """Camera-to-world poses of the registered images of the largest model, in time order."""
+    poses: dict[str, np.ndarray] = {}
+    if models:
+        best = max(models.values(), key=lambda m: m.num_reg_images())
+        for image in best.images.values():
+            if image.has_pose:
+                t_cw = np.eye(4)
+                t_cw[:3] = image.cam_from_world().matrix()
+                poses[image.name] = invert_pose(t_cw)
+    order = sorted(poses, key=lambda n: names[n])
+    return Trajectory(
+        np.array([names[n] for n in order]),
+        np.array([poses[n] for n in order]).reshape(-1, 4, 4),
+    )
 
 
 def select_keyframes(frames: Sequence[Frame], timestamps: Iterable[float]) -> list[Frame]:
