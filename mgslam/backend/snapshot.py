@@ -288,45 +288,10 @@ def snapshot_arrays(tracker: SnapshotSource) -> dict[str, np.ndarray]:
     patches = np.arange(graph.num_patches, dtype=np.int64)
     hosts = np.unique(np.asarray(graph.host, dtype=np.int64))
     values = _values(backend, pose_frames, hosts)
-    records = {r.frame: r for r in tracker.records}
-
-    def stamp(f: int) -> float:
-        record = records.get(f)
-        return float(record.timestamp) if record is not None else float("nan")
-
-    def image_path(f: int) -> str:
-        record = records.get(f)
-        return str(record.path) if record is not None and record.path else ""
-
     batches = list(registry)
-    index = {b.name: i for i, b in enumerate(batches)}
-    edge_parts: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("batch", "host", "target", "patch", "flow", "guess", "weight", "kind")
-    }
-    errors = np.zeros(len(batches))
-    modelled = np.zeros(len(batches), dtype=np.int64)
-    edge_batches = getattr(backend, "edge_batches", {})
-    for edge_set in graph.edges.values():
-        b = index.get(edge_set.name)
-        measured = edge_batches.get(edge_set.name)
-        if b is None or measured is None or batches[b].kind is BatchKind.PRIOR:
-            continue  # no factor of the backend holds these edges
-        n = len(edge_set.patches)
-        code = KIND_CODES[batches[b].kind]
-        for key, value in (
-            ("batch", np.full(n, b)),
-            ("host", np.full(n, edge_set.host)),
-            ("target", np.full(n, edge_set.target)),
-            ("patch", edge_set.patches),
-            ("flow", edge_set.targets),
-            ("guess", edge_set.guesses),
-            ("weight", edge_set.weights),
-            ("kind", np.full(n, code)),
-        ):
-            edge_parts[key].append(np.asarray(value))
-        if len(measured.edges) == n:
-            modelled[b] = len(batches[b].factors)  # the edge set is the whole batch
+    edges, modelled = _edge_arrays(graph, backend, batches)
     priors = _PriorRows()
+    errors = np.zeros(len(batches))
     for b, batch in enumerate(batches):
         edge_error = _edge_error(backend, batch.name)
         if edge_error is not None:
@@ -335,17 +300,10 @@ def snapshot_arrays(tracker: SnapshotSource) -> dict[str, np.ndarray]:
         errors[b] = sum(float(f.error(values)) for f in batch.factors)
         if batch.kind is BatchKind.PRIOR:
             modelled[b] = sum(priors.add(b, f, values) for f in batch.factors)
-
-    hosts_of, targets_of = [], []
-    for batch in batches:
-        edge_set = graph.edges.get(batch.name)
-        host = batch.meta.get("host", edge_set.host if edge_set is not None else -1)
-        target = batch.meta.get("target", edge_set.target if edge_set is not None else -1)
-        hosts_of.append(int(host))
-        targets_of.append(int(target))
-    history = backend.history
+    hosts_of, targets_of = _batch_ends(graph, batches)
     solver = "isam2" if isinstance(backend, ISAM2Backend) else type(backend).__name__
     solver = "batch" if solver == "BatchBackend" else solver
+    stamp, image_path = _record_lookup(tracker)
     arrays = {
         "version": np.array(SNAPSHOT_VERSION),
         "calib": np.asarray(tracker.calib, dtype=np.float64),
@@ -374,14 +332,83 @@ def snapshot_arrays(tracker: SnapshotSource) -> dict[str, np.ndarray]:
         "batch_pending": np.array([registry.is_pending(b.name) for b in batches], dtype=bool),
         "batch_error": errors,
         "batch_unmodelled": np.array([len(b.factors) for b in batches], dtype=np.int64) - modelled,
-        "edge_batch": _concat(edge_parts["batch"], (0,), np.int64),
-        "edge_host": _concat(edge_parts["host"], (0,), np.int64),
-        "edge_target": _concat(edge_parts["target"], (0,), np.int64),
-        "edge_patch": _concat(edge_parts["patch"], (0,), np.int64),
-        "edge_flow": _concat(edge_parts["flow"], (0, 2), np.float64),
-        "edge_guess": _concat(edge_parts["guess"], (0, 2), np.float64),
-        "edge_weight": _concat(edge_parts["weight"], (0,), np.float64),
-        "edge_kind": _concat(edge_parts["kind"], (0,), np.int8),
+        **edges,
+        **_update_arrays(backend.history),
+    }
+    arrays.update(priors.arrays())
+    return arrays
+
+
+def _record_lookup(tracker: SnapshotSource) -> tuple[Any, Any]:
+    """Functions of a frame id: its timestamp (NaN if unknown) and image path ("" if none)."""
+    records = {r.frame: r for r in tracker.records}
+
+    def stamp(f: int) -> float:
+        record = records.get(f)
+        return float(record.timestamp) if record is not None else float("nan")
+
+    def image_path(f: int) -> str:
+        record = records.get(f)
+        return str(record.path) if record is not None and record.path else ""
+
+    return stamp, image_path
+
+
+def _edge_arrays(
+    graph: Any, backend: GraphBackend, batches: list[Any]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The ``edge_*`` arrays of every edge a backend factor holds, and per batch the factors
+    those edges model (the whole batch where its edge set is)."""
+    index = {b.name: i for i, b in enumerate(batches)}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("batch", "host", "target", "patch", "flow", "guess", "weight", "kind")
+    }
+    modelled = np.zeros(len(batches), dtype=np.int64)
+    edge_batches = getattr(backend, "edge_batches", {})
+    for edge_set in graph.edges.values():
+        b = index.get(edge_set.name)
+        measured = edge_batches.get(edge_set.name)
+        if b is None or measured is None or batches[b].kind is BatchKind.PRIOR:
+            continue  # no factor of the backend holds these edges
+        n = len(edge_set.patches)
+        code = KIND_CODES[batches[b].kind]
+        for key, value in (
+            ("batch", np.full(n, b)),
+            ("host", np.full(n, edge_set.host)),
+            ("target", np.full(n, edge_set.target)),
+            ("patch", edge_set.patches),
+            ("flow", edge_set.targets),
+            ("guess", edge_set.guesses),
+            ("weight", edge_set.weights),
+            ("kind", np.full(n, code)),
+        ):
+            parts[key].append(np.asarray(value))
+        if len(measured.edges) == n:
+            modelled[b] = len(batches[b].factors)  # the edge set is the whole batch
+    shapes = {"flow": (0, 2), "guess": (0, 2)}
+    dtypes = {"flow": np.float64, "guess": np.float64, "weight": np.float64, "kind": np.int8}
+    arrays = {
+        f"edge_{k}": _concat(v, shapes.get(k, (0,)), dtypes.get(k, np.int64))
+        for k, v in parts.items()
+    }
+    return arrays, modelled
+
+
+def _batch_ends(graph: Any, batches: list[Any]) -> tuple[list[int], list[int]]:
+    """Each batch's host and target frame (its meta, else its edge set's, else -1)."""
+    hosts_of, targets_of = [], []
+    for batch in batches:
+        edge_set = graph.edges.get(batch.name)
+        host = batch.meta.get("host", edge_set.host if edge_set is not None else -1)
+        target = batch.meta.get("target", edge_set.target if edge_set is not None else -1)
+        hosts_of.append(int(host))
+        targets_of.append(int(target))
+    return hosts_of, targets_of
+
+
+def _update_arrays(history: list[Any]) -> dict[str, np.ndarray]:
+    """The ``update_*`` arrays: one row per backend update."""
+    return {
         "update_seconds": np.array([s.seconds for s in history], dtype=np.float64),
         "update_factors_added": np.array([s.factors_added for s in history], dtype=np.int64),
         "update_factors_removed": np.array([s.factors_removed for s in history], dtype=np.int64),
@@ -391,8 +418,6 @@ def snapshot_arrays(tracker: SnapshotSource) -> dict[str, np.ndarray]:
             [getattr(s, "batches_relinearized", 0) for s in history], dtype=np.int64
         ),
     }
-    arrays.update(priors.arrays())
-    return arrays
 
 
 def save_snapshot(path: Path, tracker: SnapshotSource) -> None:
