@@ -14,6 +14,7 @@ RUN_MARKER = "summary.json"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """The ``run`` subcommand and its options."""
     p = subparsers.add_parser(
         "run",
         help="track a sequence and write trajectory, summary and factor-graph snapshot",
@@ -68,6 +69,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--calib", metavar="FILE", help="intrinsics file: one line 'fx fy cx cy [k1 k2 p1 p2]'"
     )
     p.add_argument("--gt", metavar="FILE", help="ground-truth trajectory (TUM, EuRoC or KITTI)")
+    _add_run_options(p)
+    p.set_defaults(func=main)
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """Output, loop closure, mapping, frame selection and display options of ``mgslam run``."""
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<sequence>-<time>)")
     p.add_argument(
         "--overwrite", action="store_true", help="allow writing into a folder that holds a run"
@@ -97,7 +104,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="show keyframes, trajectory and patch points live in rerun (the view extra)",
     )
-    p.set_defaults(func=main)
 
 
 def prepare_out_dir(out: Path, overwrite: bool) -> Path:
@@ -135,7 +141,40 @@ def main(args: argparse.Namespace) -> int:
         path = Path(args.path)
         kind = args.dataset or detect_kind(path)
         preset = preset_for(kind)
-    overrides: list = []
+    overrides = [_cli_layer(args)]
+    config = load_config(preset, args.config, [*args.overrides, *overrides])
+    data = config["data"]
+    if path is None:
+        path = default_sequence()
+    reader = open_sequence(
+        path, kind=kind, width=data["width"], height=data["height"], calib=args.calib, gt=args.gt
+    )
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = prepare_out_dir(
+        Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}", args.overwrite
+    )
+    source = {"calib": args.calib, "gt": args.gt, "dataset": args.dataset}
+    listeners = []
+    if args.view:
+        from mgslam.inspect.view import LiveView, import_rerun
+
+        recording = import_rerun().RecordingStream("mgslam")
+        recording.spawn()
+        listeners.append(LiveView(recording))
+    result = run_slam(
+        reader, config, out, progress=not args.quiet, source=source, listeners=listeners
+    )
+    _report(result.summary, config["loop"]["enabled"])
+    print(f"wrote {out}")
+    return 0
+
+
+def _cli_layer(args: argparse.Namespace) -> dict:
+    """The config layer the command-line options make (sections they leave alone are out)."""
+    if args.max_frames is not None and args.max_frames < 0:
+        raise MgslamError(f"--max-frames must be 0 (all) or more, got {args.max_frames}")
+    if args.stride is not None and args.stride < 1:
+        raise MgslamError(f"--stride must be 1 or more, got {args.stride}")
     cli = {
         "backend": {"kind": args.backend} if args.backend else {},
         "flow": {
@@ -159,34 +198,11 @@ def main(args: argparse.Namespace) -> int:
         },
         "run": {"seed": args.seed} if args.seed is not None else {},
     }
-    if args.max_frames is not None and args.max_frames < 0:
-        raise MgslamError(f"--max-frames must be 0 (all) or more, got {args.max_frames}")
-    if args.stride is not None and args.stride < 1:
-        raise MgslamError(f"--stride must be 1 or more, got {args.stride}")
-    overrides.append({k: v for k, v in cli.items() if v})
-    config = load_config(preset, args.config, [*args.overrides, *overrides])
-    data = config["data"]
-    if path is None:
-        path = default_sequence()
-    reader = open_sequence(
-        path, kind=kind, width=data["width"], height=data["height"], calib=args.calib, gt=args.gt
-    )
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = prepare_out_dir(
-        Path(args.out) if args.out else Path("runs") / f"{reader.name}-{stamp}", args.overwrite
-    )
-    source = {"calib": args.calib, "gt": args.gt, "dataset": args.dataset}
-    listeners = []
-    if args.view:
-        from mgslam.inspect.view import LiveView, import_rerun
+    return {k: v for k, v in cli.items() if v}
 
-        recording = import_rerun().RecordingStream("mgslam")
-        recording.spawn()
-        listeners.append(LiveView(recording))
-    result = run_slam(
-        reader, config, out, progress=not args.quiet, source=source, listeners=listeners
-    )
-    s = result.summary
+
+def _report(s: dict, loop_enabled: bool) -> None:
+    """The run's figures, a few lines on stdout."""
     print(
         f"{s['frames']} frames, {s['keyframes']} keyframes, {s['fps']:.1f} frames/s, "
         f"median backend update {s['backend_update_ms']['median']:.1f} ms"
@@ -199,7 +215,5 @@ def main(args: argparse.Namespace) -> int:
         )
     if s.get("ate"):
         print(f"ATE RMSE (Sim(3)): {s['ate']['ate.rmse']:.4f} m over {s['ate']['matched']} poses")
-    if config["loop"]["enabled"]:
+    if loop_enabled:
         print(f"loop closures: {len(s['loops'])}")
-    print(f"wrote {out}")
-    return 0
