@@ -36,11 +36,10 @@ def _prior_kind(name: str) -> str:
     return "other"
 
 
-def graph_summary(snap: GraphSnapshot, worst: int = 8) -> dict[str, Any]:
-    """Everything ``graph summary`` prints, as plain data (errors in chi-square: 2 x gtsam's)."""
-    a = snap.arrays
-    chi2 = 2.0 * snap.batch_error
-    edges_per_batch = np.bincount(snap.edge_batch, minlength=snap.num_batches)
+def _by_kind(
+    snap: GraphSnapshot, chi2: np.ndarray, edges_per_batch: np.ndarray
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Batches, factors, edges and chi-square per batch kind, and per kind of prior."""
     kinds: dict[str, Any] = {}
     for kind in BATCH_KINDS:
         sel = snap.batch_kind == kind
@@ -60,6 +59,15 @@ def graph_summary(snap: GraphSnapshot, worst: int = 8) -> dict[str, Any]:
         entry["batches"] += 1
         entry["factors"] += int(snap.batch_factors[b])
         entry["chi2"] += float(chi2[b])
+    return kinds, priors
+
+
+def graph_summary(snap: GraphSnapshot, worst: int = 8) -> dict[str, Any]:
+    """Everything ``graph summary`` prints, as plain data (errors in chi-square: 2 x gtsam's)."""
+    a = snap.arrays
+    chi2 = 2.0 * snap.batch_error
+    edges_per_batch = np.bincount(snap.edge_batch, minlength=snap.num_batches)
+    kinds, priors = _by_kind(snap, chi2, edges_per_batch)
     residuals = edge_residuals(snap)
     order = np.argsort(-chi2, kind="stable")
     worst_batches = [
