@@ -96,6 +96,7 @@ class FrontendConfig:
     optimization_window: int = _f(lo=1)
     removal_window: int = _f(lo=1)
     patch_lifetime: int = _f(lo=1)
+    backward_frames: int = _pending(0, lo=0)
     keyframe_threshold: float = _f(lo=0)
     keyframe_rotation_weight: float = _pending(1.0, **FRACTION)
     motion_damping: float = _f(**FRACTION)
