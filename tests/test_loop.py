@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import json
-import time
+import socket
 
 import cv2
 import numpy as np
 import pytest
 
-from factors.batches import BatchKind
 from mgslam.cli.main import main as cli_main
 from mgslam.config import load_config
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.errors import MgslamError
+from mgslam.factors.batches import BatchKind
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.patch_graph import PatchGraph
-from mgslam.frontend.sampler import make_sampler
 from mgslam.frontend.tracker import Keyframe
 from mgslam.loop.closer import LoopCloser
 from mgslam.loop.detection import LoopVerifier, find_candidates
@@ -29,6 +28,7 @@ from mgslam.loop.embedding import (
 )
 from mgslam.loop.index import INDEX_NAME, KeyframeIndex
 from mgslam.loop.query import query
+from mgslam.pipeline import make_sampler
 
 TINY_MODEL = "mgslam-test-tiny"
 TINY_CONFIG = {
@@ -216,12 +216,19 @@ def test_fallback_is_fast_and_says_so(tmp_path, monkeypatch, views, lap, capsys)
     from huggingface_hub import constants
 
     monkeypatch.setattr(constants, "HF_HUB_OFFLINE", True)
+    attempts: list[object] = []
+
+    def no_network(sock: socket.socket, address: object) -> None:
+        attempts.append(address)
+        raise OSError("this test allows no network connection")
+
+    # fast means it never waits on the network: no connection is even tried
+    monkeypatch.setattr(socket.socket, "connect", no_network)
     messages: list[str] = []
-    started = time.perf_counter()
     embedder = make_embedder(
         _loop_config(descriptor="clip"), messages.append, cache_dir=str(tmp_path)
     )
-    assert time.perf_counter() - started < 5.0
+    assert attempts == []
     assert isinstance(embedder, GradientDescriptor)
     assert len(messages) == 1 and "\n" not in messages[0]
     assert "not cached" in messages[0] and FALLBACK_DESCRIPTOR in messages[0]

@@ -1,6 +1,6 @@
 """Reliability: bad input to every command, a corrupt frame, tracking failures, crash safety,
-reproducibility. The cases live in tools/robustness.py (which also prints them as a table); each
-is one test here.
+reproducibility. The cases live in tests/reliability_cases.py (tools/robustness.py prints them
+as a table); each is one test here.
 
 Existing tests that cover a case at the library level (kept, not repeated; the CLI tests below add
 the command-line contract: exit status 2 and exactly one stderr line naming the file):
@@ -26,28 +26,13 @@ the command-line contract: exit status 2 and exactly one stderr line naming the 
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
-
-TOOL = Path(__file__).resolve().parents[1] / "tools" / "robustness.py"
-
-
-def _load_tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("mgslam_robustness_tool", TOOL)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-rb = _load_tool()
+import reliability_cases as rb
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +120,7 @@ def test_judge_tracking_flags_nan_and_unmarked_blank_frames(base, tmp_path: Path
     """A fake result with a NaN pose and an unmarked blank frame fails the tracking check."""
     from types import SimpleNamespace
 
-    from mgslam.eval.trajectory import Trajectory, write_tum
+    from mgslam.trajectory import Trajectory, write_tum
 
     frames = list(base.frames[:6])
     frames[3] = type(frames[3])(
@@ -180,8 +165,8 @@ def test_failed_write_keeps_the_old_file(tmp_path: Path) -> None:
 
 
 def test_segments_and_finite_filter() -> None:
-    from mgslam.eval.trajectory import Trajectory
     from mgslam.slam import _finite_poses, _segments
+    from mgslam.trajectory import Trajectory
 
     assert _segments([5, 3, 4, 9, 11, 10, 20]) == [[3, 5], [9, 11], [20, 20]]
     poses = np.repeat(np.eye(4)[None], 4, axis=0)

@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 import yaml
 from scipy.spatial.transform import Rotation
+from shared_data import SHARED_DATA
 
 from mgslam.cli import main as cli_main
 from mgslam.errors import MgslamError
 from mgslam.eval.associate import associate
-from mgslam.eval.trajectory import (
+from mgslam.geometry import rotation_angle
+from mgslam.trajectory import (
     Trajectory,
     read_euroc_cam_txt,
     read_euroc_csv,
@@ -27,11 +29,10 @@ from mgslam.eval.trajectory import (
     write_kitti,
     write_tum,
 )
-from mgslam.geometry import rotation_angle
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = SHARED_DATA
 needs_data = pytest.mark.skipif(
-    not DATA.is_dir(), reason=f"reference data folder {DATA} (../shared/data) is absent"
+    not DATA.is_dir(), reason=f"reference data folder {DATA} is absent (set MGSLAM_DATA)"
 )
 
 
