@@ -34,6 +34,8 @@ import numpy as np
 import pytest
 import reliability_cases as rb
 
+from mgslam.eval.metrics import ate
+
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory: pytest.TempPathFactory):
@@ -112,8 +114,12 @@ def test_tracking_survives(case: str, scenes, tmp_path: Path) -> None:
         assert [20, 20] in result.summary["lost_segments"] or any(
             a <= 20 <= b for a, b in result.summary["lost_segments"]
         )
-    # a short loss resumes the segment; a jump to an unseen view starts a new one
-    assert len(result.summary["segments"]) == (2 if "jump" in case else 1)
+    # a short loss resumes the segment; so does a jump of 36 degrees, relocalized against the
+    # map (one trajectory: 6.1 cm ATE over all 34 frames and 2.2 m when measured)
+    assert len(result.summary["segments"]) == 1
+    if case == "sudden jump":
+        assert 18 in result.summary["relocated_frames"]
+        assert ate(reader.gt, result.trajectory, "sim3", 0.01).rmse < 0.12
 
 
 def test_judge_tracking_flags_nan_and_unmarked_blank_frames(base, tmp_path: Path) -> None:
