@@ -178,7 +178,8 @@ class PairEdges:
     """The n edges from host frame patches into one target frame, ready to linearize.
 
     ``slots`` index the patches in the host's inverse-depth vector (one ``m``-vector variable per
-    host frame); ``weights`` are the flow confidences. The object keeps its own copies.
+    host frame); ``weights`` are the flow confidences, (n,) for both image axes alike or (n, 2)
+    per axis (x, y). The object keeps its own copies.
     """
 
     def __init__(
@@ -195,7 +196,8 @@ class PairEdges:
         self.slots = np.array(slots, dtype=np.int64).ravel()
         self.rays = bearings(self.fxy, host_pixels)
         self.targets = np.array(targets, dtype=np.float64).reshape(-1, 2)
-        w = np.asarray(weights, dtype=np.float64).ravel()
+        w = np.asarray(weights, dtype=np.float64)
+        w = w.reshape(-1, 2) if w.ndim == 2 else w.ravel()
         n = len(self.slots)
         if n == 0:
             raise ValueError("a pair factor needs at least one edge")
@@ -256,7 +258,19 @@ def _whiten(
     sqrt_w: np.ndarray,
     huber: float,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Scale residuals and Jacobians by the confidence and the Huber IRLS weight (in place)."""
+    """Scale residuals and Jacobians by the confidence and the Huber IRLS weight (in place).
+
+    ``sqrt_w`` is (n,) (both axes alike) or (n, 2) (per axis)."""
+    if sqrt_w.ndim == 2:
+        res *= sqrt_w
+        if huber > 0:
+            huber_w = np.sqrt(huber_weights(np.hypot(res[:, 0], res[:, 1]), huber))
+            res *= huber_w[:, None]
+            sqrt_w = sqrt_w * huber_w[:, None]
+        if jp is not None and jd is not None:
+            jp *= sqrt_w[:, :, None]
+            jd *= sqrt_w
+        return res, jp, jd
     scale = sqrt_w
     if huber > 0:
         norms = scale * np.hypot(res[:, 0], res[:, 1])
@@ -335,7 +349,10 @@ def _quadratics_chunk(
         first.min_depth,
     )
     assert jp is not None and jd is not None
-    res, jp, jd = _whiten(res, jp, jd, np.concatenate([e.sqrt_w for e in edges]), first.huber)
+    sqrt_w = [e.sqrt_w for e in edges]
+    if any(w.ndim == 2 for w in sqrt_w):  # per-axis weights: give the scalar ones both axes
+        sqrt_w = [w if w.ndim == 2 else np.repeat(w[:, None], 2, axis=1) for w in sqrt_w]
+    res, jp, jd = _whiten(res, jp, jd, np.concatenate(sqrt_w), first.huber)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     g_pose = -np.add.reduceat(jp[:, 0] * res[:, :1] + jp[:, 1] * res[:, 1:], starts, axis=0)
     cross_edges = jp[:, 0] * jd[:, :1] + jp[:, 1] * jd[:, 1:]

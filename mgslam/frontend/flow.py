@@ -8,13 +8,13 @@ the forward-backward disagreement and the photometric error.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
 
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow_types import FlowResult, PatchFlow
+from mgslam.frontend.lk import LK_CRITERIA, PairRunner, lk_align, pair_selections
 
 
 class LKFlow:
@@ -40,30 +40,13 @@ class LKFlow:
         self.fb_threshold = fb_threshold
         self.photo_threshold = photo_threshold
         self.backward = backward
-        self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
-        self._pool: ThreadPoolExecutor | None = None
+        self.criteria = LK_CRITERIA
+        self._pairs = PairRunner("lk")
 
     def _lk(
         self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray, levels: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        p0 = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 1, 2)
-        p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2).copy()
-        out, status, err = cv2.calcOpticalFlowPyrLK(
-            src,
-            dst,
-            p0,
-            p1,
-            winSize=self.window,
-            maxLevel=levels,
-            criteria=self.criteria,
-            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-        )
-        with np.errstate(invalid="ignore"):  # lost points may carry garbage errors
-            return (
-                out.reshape(-1, 2).astype(np.float64),
-                status.reshape(-1) > 0,
-                err.reshape(-1).astype(np.float64),
-            )
+        return lk_align(src, dst, points, guess, self.window, levels, self.criteria)
 
     def track(
         self, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray | None = None
@@ -105,21 +88,13 @@ class LKFlow:
         targets = np.asarray(targets)
         out = np.zeros((len(hosts), 2))
         conf = np.zeros(len(hosts))
-        # the edges of each (host, target) pair, pairs in sorted order, edges in input order
-        order = np.lexsort((targets, hosts))
-        breaks = np.flatnonzero(np.diff(hosts[order]) | np.diff(targets[order])) + 1
-        selections = np.split(order, breaks) if len(order) else []
+        selections = pair_selections(hosts, targets)
 
         def track(sel: np.ndarray) -> FlowResult:
             host, target = int(hosts[sel[0]]), int(targets[sel[0]])
             return self.track(images[host], images[target], centres[sel], reprojections[sel])
 
-        if cv2.getNumThreads() > 1 and len(selections) > 1:
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(cv2.getNumThreads(), thread_name_prefix="lk")
-            results = list(self._pool.map(track, selections))
-        else:
-            results = [track(sel) for sel in selections]
+        results = self._pairs.map(track, selections)
         for sel, result in zip(selections, results, strict=True):
             out[sel] = result.targets
             conf[sel] = result.confidence

@@ -15,10 +15,15 @@ import numpy as np
 
 @dataclass
 class FlowResult:
-    """Per edge: ``targets`` (E, 2) pixels and ``confidence`` (E,) in [0, 1]."""
+    """Per edge: ``targets`` (E, 2) pixels and ``confidence`` (E,) in [0, 1].
+
+    ``weights`` (E, 2), where a flow has them, are per image axis factor weights (relative
+    inverse variances); None: the factors weigh both axes by ``confidence``.
+    """
 
     targets: np.ndarray
     confidence: np.ndarray
+    weights: np.ndarray | None = None
 
 
 class PatchFlow(Protocol):

@@ -706,6 +706,8 @@ class Tracker:
             part = slice(start, start + len(host_ids))
             start = part.stop
             flow, confidence = result.targets[part], result.confidence[part]
+            # per-axis factor weights where the flow has them, else the confidence
+            weights = confidence if result.weights is None else result.weights[part]
             keep = confidence > MIN_CONFIDENCE
             if target == self.graph.frames[-1] and host != target:
                 newest.append((host_ids[keep], flow[keep]))
@@ -722,7 +724,7 @@ class Tracker:
             self.graph.put_edges(edges)
             self._window_edges[name] = None
             placed[target].append(
-                (name, host, self._pair_edges(edges.patches, edges.targets, edges.weights))
+                (name, host, self._pair_edges(edges.patches, edges.targets, weights[keep]))
             )
         if newest:  # positions in the newest frame start the next one
             patch_ids, positions = zip(*newest, strict=True)
