@@ -107,10 +107,13 @@ class FrontendConfig:
 
 @dataclass(frozen=True)
 class FlowConfig:
-    """Patch flow: Lucas-Kanade's window and confidences, or a network's checkpoint."""
+    """Patch flow: Lucas-Kanade's window and confidences, the learned head, or a checkpoint."""
 
     kind: str = _f(choices=("lk", "learned", "dpvo"))
     weights: str = field()
+    head: str = field()  # learned: the shipped LK head's name, or 'patchnet'
+    head_sigma: float = _f(**POSITIVE)
+    head_2d: bool = field()
     lk_window: int = _f(lo=3)
     lk_levels: int = _f(lo=0)
     fb_threshold: float = _f(**POSITIVE)

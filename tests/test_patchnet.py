@@ -120,7 +120,7 @@ def test_learned_flow_without_checkpoint_fails_with_hint(monkeypatch, tmp_path: 
 
     monkeypatch.setattr(patchnet, "DEFAULT_WEIGHTS", tmp_path / "absent.pt")
     with pytest.raises(MgslamError, match="tools/train_patchnet.py") as err:
-        make_flow({"kind": "learned", "weights": ""})
+        make_flow({"kind": "learned", "weights": "", "head": "patchnet"})
     assert "\n" not in str(err.value)
     with pytest.raises(MgslamError, match="--weights"):
         make_flow({"kind": "dpvo", "weights": ""})

@@ -2,6 +2,15 @@
 
     .venv/bin/python tools/bench_patchnet.py [--variant dpvo|small] [--weights FILE]
         [--patches 96] [--window 10] [--size 640x480] [--threads 1]
+    .venv/bin/python tools/bench_patchnet.py --slam [--seeds 3] [--synthetic DIR ...]
+        [--real ../shared/data/real] [--flows lk,learned] [-- extra mgslam run options]
+
+``--slam`` compares flows end to end instead: per sequence (the held-out synthetic sequences,
+rendered from rooms and seeds never used in training, and every real sequence) and seed, one
+``mgslam run PATH --no-map --no-loop --seed S --quiet --flow F`` per flow, the flows of a seed
+back to back; it prints the median ATE over seeds, the tracking losses (lost frames, segments)
+and the frame rate of each flow relative to the first one (median of the back-to-back ratios),
+by wall time and by CPU time (user + system of the run's process: steadier on a shared machine).
 
 Prints milliseconds for: encoding one frame (both encoders); the flow the frontend asks for per
 frame (``window`` host frames x ``patches`` patches into the newest frame, one predict call per
@@ -12,8 +21,13 @@ patch of the ``window`` frames into every frame of the window, in one batch).
 from __future__ import annotations
 
 import argparse
+import json
+import resource
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -36,7 +50,132 @@ def timed(fn, repeat: int) -> float:
     return 1e3 * float(np.median(times))
 
 
+ROOT = Path(__file__).resolve().parents[1]
+HELDOUT = (("loop", 40), ("line", 41))  # held-out synthetic sequences: rooms 40/41, never trained
+
+
+def heldout_sequences(folder: Path, frames: int = 150) -> list[Path]:
+    """The held-out synthetic sequences under ``folder`` (rendered on first use)."""
+    from mgslam.data.synthetic import render_sequence, sequence_complete
+
+    out = []
+    for path, seed in HELDOUT:
+        where = folder / f"{path}{seed}"
+        if not sequence_complete(where):
+            render_sequence(
+                where,
+                path=path,
+                frames=frames,
+                rate=15.0,
+                seed=seed,
+                progress=False,
+                overwrite=True,
+            )
+        out.append(where)
+    return out
+
+
+def slam_run(path: Path, flow: str, seed: int, work: Path, extra: list[str]) -> dict:
+    """One ``mgslam run``; ATE (m), fps, lost frames and segments from its summary."""
+    kind, *sets = flow.split("+")  # e.g. learned+flow.head_2d=false
+    out = work / f"{path.name}-{flow.replace('=', '_')}-seed{seed}"
+    command = [
+        str(ROOT / ".venv" / "bin" / "mgslam"), "run", str(path), "--no-map", "--no-loop",
+        "--seed", str(seed), "--quiet", "--overwrite", "--out", str(out), "--flow", kind,
+        *[arg for s in sets for arg in ("--set", s)], *extra,
+    ]  # fmt: skip
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    proc = subprocess.run(command, capture_output=True, text=True)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_s = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    summary_file = out / "summary.json"
+    summary = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+    ate = (summary.get("ate") or {}).get("ate.rmse")
+    return {
+        "ok": proc.returncode == 0 and ate is not None,
+        "ate": ate,
+        "fps": summary.get("fps"),
+        "cpu_fps": summary["frames"] / cpu_s if summary.get("frames") and cpu_s > 0 else None,
+        "lost": len(summary.get("lost_frames", [])),
+        "segments": len(summary.get("segments", [])),
+        "flow_s": (summary.get("time_per_stage_s") or {}).get("flow"),
+        "error": "" if proc.returncode == 0 else (proc.stderr.strip().splitlines() or ["?"])[-1],
+    }
+
+
+def slam_main(argv: list[str]) -> int:
+    """``--slam``: the end-to-end comparison of flows."""
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    p = argparse.ArgumentParser(description="lk vs learned flow, end to end")
+    p.add_argument("--slam", action="store_true")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument(
+        "--flows", default="lk,learned", help="comma-separated, each KIND[+KEY=VALUE...]"
+    )
+    p.add_argument(
+        "--synthetic",
+        type=Path,
+        default=ROOT / "runs" / "heldout",
+        help="folder of the held-out synthetic sequences (rendered there if absent)",
+    )
+    p.add_argument("--real", type=Path, default=ROOT.parent / "shared" / "data" / "real")
+    p.add_argument("--only", default="", help="run only sequences whose name contains this")
+    p.add_argument("--work", type=Path, default=None, help="run folders (default: temporary)")
+    p.add_argument("--json", type=Path, default=None, help="write every run's figures here")
+    args = p.parse_args(argv)
+    flows = [f for f in args.flows.split(",") if f]
+    seqs = heldout_sequences(args.synthetic)
+    if args.real.is_dir():
+        seqs += sorted(q for q in args.real.iterdir() if q.is_dir())
+    seqs = [q for q in seqs if args.only in q.name]
+    work = args.work or Path(tempfile.mkdtemp(prefix="bench_patchnet-"))
+    rows: dict[str, dict[str, list[dict]]] = {}
+    for path in seqs:
+        for seed in range(args.seeds):
+            for flow in flows:  # back to back
+                r = slam_run(path, flow, seed, work, extra)
+                rows.setdefault(path.name, {}).setdefault(flow, []).append(r)
+                print(f"{path.name} seed {seed} {flow}: {r}", file=sys.stderr, flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    head = f"{'sequence':<28}" + "".join(f" {f + ' ATE':>13} {f + ' lost/seg':>16}" for f in flows)
+    print(
+        head
+        + "".join(f" {f + '/' + flows[0] + ' fps':>18}" for f in flows[1:])
+        + "".join(f" {f + '/' + flows[0] + ' cpu fps':>22}" for f in flows[1:])
+    )
+    ratios_all: dict[str, dict[str, list[float]]] = {}
+    for name, by_flow in rows.items():
+        line = f"{name:<28}"
+        for flow in flows:
+            runs = by_flow[flow]
+            ates = [r["ate"] for r in runs if r["ate"] is not None]
+            ate = f"{np.median(ates):.4f}" if len(ates) == len(runs) else f"{len(ates)} ok"
+            lost = f"{sum(r['lost'] for r in runs)}/{sum(r['segments'] for r in runs)}"
+            line += f" {ate:>13} {lost:>16}"
+        for key, width in (("fps", 18), ("cpu_fps", 22)):
+            for flow in flows[1:]:
+                ratios = [
+                    b[key] / a[key]
+                    for a, b in zip(by_flow[flows[0]], by_flow[flow], strict=True)
+                    if a[key] and b[key]
+                ]
+                ratios_all.setdefault(key, {}).setdefault(flow, []).extend(ratios)
+                line += f" {np.median(ratios) if ratios else float('nan'):>{width}.3f}"
+        print(line)
+    for key, by_flow_ratios in ratios_all.items():
+        for flow, ratios in by_flow_ratios.items():
+            print(
+                f"{flow}/{flows[0]} {key}, median of all {len(ratios)} back-to-back pairs: "
+                f"{np.median(ratios):.3f}"
+            )
+    return 0
+
+
 def main() -> int:
+    if "--slam" in sys.argv[1:]:
+        return slam_main(sys.argv[1:])
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", choices=("dpvo", "small"), default="dpvo")
     p.add_argument("--weights", help="checkpoint (default: random weights of --variant)")

@@ -1,6 +1,13 @@
 """Train the patch network on synthetic frame pairs (CPU), resumable; evaluate against LK.
 
     nice -n 15 .venv/bin/python tools/train_patchnet.py [--out runs/patchnet] [--minutes 25]
+    nice -n 10 .venv/bin/python tools/train_patchnet.py --model head [--out runs/head] [--ship]
+
+``--model head`` trains the LK head (mgslam.frontend.patchnet.head; its own options, see
+``--model head --help``): edges of rendered, augmented pairs, cached in --out, resumable from
+--out/head_last.pt, a per-step log head_log.csv, weights lk_head.npz (``--ship``: into the
+package, with the log).
+
 
 Renders (once, cached in --out) clusters of frames along 'loop' and 'line' paths of the
 training seeds' rooms and a held-out set from other seeds. Training resumes from --out/last.pt
@@ -201,7 +208,90 @@ def training_meta(args: argparse.Namespace) -> dict:
     }
 
 
+def parse_head_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description="Train the LK head (--model head) on synthetic edges")
+    p.add_argument("--model", choices=("head",), default="head")
+    p.add_argument("--out", type=Path, default=Path("runs/head"), help="working folder")
+    p.add_argument("--train-seeds", type=_seeds, default=list(range(10, 30)))
+    p.add_argument("--heldout-seeds", type=_seeds, default=[30, 31])
+    p.add_argument("--hosts", type=int, default=16, help="host views per training room")
+    p.add_argument("--points", type=int, default=160, help="patch centres per pair")
+    p.add_argument("--size", type=_size, default=(640, 480), help="render size WxH")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=2048, help="edges per step")
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--lr", type=float, default=2e-3)
+    p.add_argument("--minutes", type=float, default=20.0, help="training wall-time cap")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fresh", action="store_true", help="ignore an existing head_last.pt")
+    p.add_argument("--ship", action="store_true", help="copy weights and log into the package")
+    return p.parse_args(argv)
+
+
+def main_head(argv: list[str] | None = None) -> int:
+    """Generate (cached) edges, train the LK head, evaluate on the held-out rooms, save."""
+    import shutil
+
+    from mgslam.frontend.patchnet.head import DEFAULT_HEAD, WEIGHTS_DIR
+    from mgslam.frontend.patchnet.head_training import cached_edges, evaluate, train_head
+
+    args = parse_head_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    if set(args.train_seeds) & set(args.heldout_seeds):
+        print("train_patchnet: error: training and held-out seeds overlap", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.fresh:
+        (args.out / "head_last.pt").unlink(missing_ok=True)
+    held_hosts = max(1, args.hosts // 2)
+    common = {"seed": args.seed, "size": args.size, "points": args.points}
+    heldout = cached_edges(args.out, "heldout", args.heldout_seeds, held_hosts, **common)
+    train = cached_edges(args.out, "train", args.train_seeds, args.hosts, **common)
+    meta = {
+        "model": "lk_head",
+        "trained_on": {
+            "renderer": "mgslam.data.synthetic (supersample 1), head_data.generate",
+            "seeds": args.train_seeds,
+            "hosts_per_seed": args.hosts,
+            "points_per_pair": args.points,
+            "size": list(args.size),
+            "edges": int(len(train.feats)),
+            "batch": args.batch,
+            "lr": args.lr,
+            "hidden": args.hidden,
+            "seed": args.seed,
+        },
+        "heldout_seeds": args.heldout_seeds,
+    }
+    t0 = time.perf_counter()
+    model = train_head(
+        train,
+        heldout,
+        args.out,
+        args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        seed=args.seed,
+        hidden=args.hidden,
+        minutes=args.minutes,
+        meta=meta,
+    )
+    report = evaluate(model, heldout)
+    model.meta["heldout"] = report
+    model.meta["trained_on"]["wall_time_s"] = round(time.perf_counter() - t0, 1)
+    model.save(args.out / "lk_head.npz")
+    write_json(args.out / "head_eval.json", report)
+    print(json.dumps(report, indent=1))
+    if args.ship:
+        shutil.copyfile(args.out / "lk_head.npz", WEIGHTS_DIR / f"{DEFAULT_HEAD}.npz")
+        shutil.copyfile(args.out / "head_log.csv", WEIGHTS_DIR / f"{DEFAULT_HEAD}_log.csv")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    if "--model" in (sys.argv[1:] if argv is None else argv):
+        return main_head(argv)
     args = parse_args(argv)
     torch.set_num_threads(max(1, args.threads))
     torch.manual_seed(args.seed)

@@ -14,8 +14,19 @@ __all__ = ["DEFAULT_WEIGHTS", "make_learned_flow"]
 
 
 def make_learned_flow(kind: str, config: Mapping):
-    """The ``LearnedFlow`` for flow ``kind`` 'learned' or 'dpvo' from the config's ``weights``."""
+    """The flow ``kind`` 'learned' or 'dpvo'.
+
+    'learned' is the LK head (``head.LKHeadFlow``) with the shipped weights named by the config's
+    ``head``, or with ``weights`` where that is an ``.npz`` file; with any other ``weights`` file
+    (or ``head: patchnet``) it is the patch network of that checkpoint. 'dpvo' needs DPVO's
+    released checkpoint as ``weights``.
+    """
     weights = str(config.get("weights") or "")
+    head = str(config.get("head") or "")
+    if kind == "learned" and head != "patchnet" and (not weights or weights.endswith(".npz")):
+        from mgslam.frontend.patchnet.head import make_head_flow
+
+        return make_head_flow(config, weights)
     if not weights:
         if kind == "dpvo":
             raise MgslamError(
