@@ -37,11 +37,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--flow",
         choices=("lk", "learned", "dpvo"),
         default=None,
-        help="patch flow: lk (pyramidal Lucas-Kanade, default), learned (our patch network), "
-        "dpvo (DPVO's released weights, with --weights dpvo.pth)",
+        help="patch flow: lk (pyramidal Lucas-Kanade, default), learned (LK with the shipped "
+        "learned head; with --weights FILE.pt our patch network), dpvo (DPVO's released "
+        "weights, with --weights dpvo.pth)",
     )
     p.add_argument(
-        "--weights", metavar="FILE", help="patch network checkpoint for --flow learned|dpvo"
+        "--weights",
+        metavar="FILE",
+        help="checkpoint for --flow learned (an LK head .npz or a patch network) or dpvo",
     )
     p.add_argument(
         "--config",

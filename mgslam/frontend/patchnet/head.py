@@ -85,11 +85,15 @@ def _sample(image: np.ndarray, centres: np.ndarray, side: int) -> np.ndarray:
 
 
 def _box(values: np.ndarray) -> np.ndarray:
-    """Sums of every PATCH x PATCH box of (n, S, S) -> (n, 2R+1, 2R+1) (integral images)."""
-    c = np.zeros((len(values), _SIDE + 1, _SIDE + 1), np.float32)
-    np.cumsum(np.cumsum(values, axis=1), axis=2, out=c[:, 1:, 1:])
-    p = PATCH
-    return c[:, p:, p:] - c[:, :-p, p:] - c[:, p:, :-p] + c[:, :-p, :-p]
+    """Sums of every PATCH x PATCH box of (n, S, S) -> (n, 2R+1, 2R+1) (separable sums)."""
+    k = 2 * RADIUS + 1
+    rows = values[:, :, 0:k].copy()
+    for i in range(1, PATCH):
+        rows += values[:, :, i : i + k]
+    out = rows[:, 0:k].copy()
+    for i in range(1, PATCH):
+        out += rows[:, i : i + k]
+    return out
 
 
 def _ncc(host: np.ndarray, window: np.ndarray) -> np.ndarray:
@@ -351,5 +355,5 @@ def make_head_flow(config: Mapping, weights: str = "") -> LKHeadFlow:
         model,
         lk,
         sigma=float(config.get("head_sigma", 0.5)),
-        two_d=bool(config.get("head_2d", True)),
+        two_d=bool(config.get("head_2d", False)),
     )
