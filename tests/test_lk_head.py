@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-from factors.reprojection import PairEdges, pair_quadratics
 from mgslam.camera import Intrinsics
 from mgslam.errors import MgslamError
+from mgslam.factors.reprojection import PairEdges, pair_quadratics
 from mgslam.frontend.flow import LKFlow, make_flow
 from mgslam.frontend.patchnet.head import (
     DEFAULT_HEAD,

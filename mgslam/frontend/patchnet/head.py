@@ -1,6 +1,6 @@
 """A compact learned head on Lucas-Kanade: per edge a flow correction and a 2-D confidence.
 
-Forward LK (``LKFlow``'s window and levels) gives each edge a target; around it a few cheap
+Forward LK (the LK flow's window and levels) gives each edge a target; around it a few cheap
 features are measured (normalized cross-correlation of the host patch over a 5 x 5 window of
 offsets in the target, the gradient structure tensors and contrast of the host patch and of
 the target patch, LK's photometric error, how far LK moved). LK runs forward only: the
@@ -29,7 +29,8 @@ import cv2
 import numpy as np
 
 from mgslam.errors import MgslamError
-from mgslam.frontend.flow import FlowResult, LKFlow, PairRunner, pair_selections
+from mgslam.frontend.flow_types import FlowResult
+from mgslam.frontend.lk import PairRunner, lk_align, pair_selections
 
 PATCH = 7  # host patch side (px) of the correlation features
 RADIUS = 2  # correlation offsets -RADIUS..RADIUS per axis, at each of the two levels
@@ -53,11 +54,16 @@ class LKStats:
 
 
 def lk_stats(
-    lk: LKFlow, src: np.ndarray, dst: np.ndarray, points: np.ndarray, guess: np.ndarray
+    src: np.ndarray,
+    dst: np.ndarray,
+    points: np.ndarray,
+    guess: np.ndarray,
+    window: int = 13,
+    levels: int = 1,
 ) -> LKStats:
     """Forward LK of ``points`` from ``src`` into ``dst`` starting at ``guess`` (no backward
     pass: the head's correlation features take the place of the forward-backward check)."""
-    forward, ok, photo = lk._lk(src, dst, points, guess, lk.levels)
+    forward, ok, photo = lk_align(src, dst, points, guess, (window, window), levels)
     h, w = dst.shape[:2]
     ok &= np.isfinite(forward).all(axis=1)
     forward = np.where(np.isfinite(forward), forward, guess)
@@ -278,16 +284,24 @@ def decode(out: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 class LKHeadFlow:
-    """``PatchFlow``: LK (``lk``'s window and levels) refined and weighted by a ``HeadModel``.
+    """``PatchFlow``: forward LK (``window`` px, ``levels`` pyramid levels) refined and
+    weighted by a ``HeadModel``.
 
     LK runs per (host, target) pair, on OpenCV's threads like ``LKFlow``; features and the MLP
     run once over all edges of the call. ``two_d`` False gives the factors the scalar
     confidence only (``weights`` None).
     """
 
-    def __init__(self, model: HeadModel, lk: LKFlow, sigma: float = 0.5, two_d: bool = True):
+    def __init__(
+        self,
+        model: HeadModel,
+        window: int = 13,
+        levels: int = 1,
+        sigma: float = 0.5,
+        two_d: bool = True,
+    ):
         self.model = model
-        self.lk = lk
+        self.window, self.levels = int(window), int(levels)
         self.sigma = float(sigma)
         self.two_d = two_d
         self._pairs = PairRunner("lkhead")
@@ -309,7 +323,7 @@ class LKHeadFlow:
 
         def one(sel: np.ndarray) -> tuple[LKStats, np.ndarray, np.ndarray]:
             src, dst = images[int(hosts[sel[0]])], images[int(targets[sel[0]])]
-            st = lk_stats(self.lk, src, dst, centres[sel], guesses[sel])
+            st = lk_stats(src, dst, centres[sel], guesses[sel], self.window, self.levels)
             return st, _sample(src, centres[sel], PATCH), _sample(dst, st.forward, _SIDE)
 
         parts = self._pairs.map(one, selections)
@@ -350,10 +364,10 @@ class LKHeadFlow:
 def make_head_flow(config: Mapping, weights: str = "") -> LKHeadFlow:
     """The LK head flow of the flow config (``head``, ``head_sigma``, ``head_2d``, LK keys)."""
     model = HeadModel.load(head_path(weights or str(config.get("head") or DEFAULT_HEAD)))
-    lk = LKFlow(window=int(config.get("lk_window", 13)), levels=int(config.get("lk_levels", 1)))
     return LKHeadFlow(
         model,
-        lk,
+        window=int(config.get("lk_window", 13)),
+        levels=int(config.get("lk_levels", 1)),
         sigma=float(config.get("head_sigma", 0.5)),
         two_d=bool(config.get("head_2d", False)),
     )

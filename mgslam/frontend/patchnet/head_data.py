@@ -18,7 +18,6 @@ import cv2
 import numpy as np
 
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
-from mgslam.frontend.flow import LKFlow
 from mgslam.frontend.patchnet.head import lk_stats, pair_features
 from mgslam.frontend.patchnet.training import gt_flow
 
@@ -138,13 +137,13 @@ def pair_edges(
     gt: np.ndarray,
     points: np.ndarray,
     visible: np.ndarray,
-    lk: LKFlow,
+    lk: tuple[int, int],
     rng: np.random.Generator,
     motion: int,
 ) -> EdgeData:
-    """Features and labels of one (augmented) pair."""
+    """Features and labels of one (augmented) pair; ``lk`` is LK's (window, levels)."""
     guess = gt + guess_noise(len(gt), rng)
-    stats = lk_stats(lk, host, target, points, guess)
+    stats = lk_stats(host, target, points, guess, *lk)
     feats = pair_features(host, target, points, guess, stats)
     return EdgeData(
         feats,
@@ -168,7 +167,7 @@ def generate(
 ) -> EdgeData:
     """The edges of ``hosts_per_seed`` host views per room seed (all fixed by ``seed``)."""
     k = synthetic_intrinsics(*size)
-    lk = LKFlow(window=lk_window, levels=lk_levels)
+    lk = (lk_window, lk_levels)
     parts: list[EdgeData] = []
     for room in seeds:
         rng = np.random.default_rng([seed, room])
