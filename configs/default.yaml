@@ -27,7 +27,7 @@ frontend:
   border: 8                 # px margin kept free of patch centres
 
 flow:
-  kind: learned             # learned (LK + the shipped head) | lk | dpvo
+  kind: lk                  # lk | learned (LK + the shipped head) | dpvo
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
   head_sigma: 0.5           # px; LK-head weight per axis p * s^2 / (s^2 + variance)

@@ -37,9 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--flow",
         choices=("lk", "learned", "dpvo"),
         default=None,
-        help="patch flow: learned (Lucas-Kanade with the shipped learned head, default; with "
-        "--weights FILE.pt our patch network), lk (pyramidal Lucas-Kanade with hand-made "
-        "confidences), dpvo (DPVO's released weights, with --weights dpvo.pth)",
+        help="patch flow: lk (pyramidal Lucas-Kanade with hand-made confidences, default), "
+        "learned (Lucas-Kanade with the shipped learned head; with --weights FILE.pt our patch "
+        "network), dpvo (DPVO's released weights, with --weights dpvo.pth)",
     )
     p.add_argument(
         "--weights",
