@@ -6,3 +6,8 @@
 data:
   width: 1024
   height: 480
+# Driving: the learned flow (LK + the shipped head) against lk, --no-map, seeds 0-3 on the clips of
+# ../shared/data/real: kitti_clip2 35.8 cm against 43.9 cm median ATE, kitti_clip1 5.4 against
+# 5.6 cm (tools/bench_patchnet.py, seeds 0-2: 32 against 45 cm and 3.9 against 6.2 cm).
+flow:
+  kind: learned
