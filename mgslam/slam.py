@@ -148,6 +148,7 @@ class _Tracking:
     started: float
     processed: int = 0
     read_time: float = 0.0
+    first_frame_at: float | None = None  # Unix time the first frame was tracked (start-up)
     interrupted: bool = False
     failure: Exception | None = None
 
@@ -170,6 +171,8 @@ def _track_frames(
             tracker.process(frame)
             frames.release()
             run.processed += 1
+            if run.processed == 1:
+                run.first_frame_at = time.time()
             bar.update(1)
             if run.processed % CHECKPOINT_FRAMES == 0:
                 _checkpoint(tracker, out_dir)
@@ -244,6 +247,7 @@ def _summary(
         "solver_recoveries": backend.recoveries,
         "loops": [],
         "time_s": elapsed,
+        "first_frame_at": run.first_frame_at,
         "fps": run.processed / elapsed if elapsed > 0 else 0.0,
         "time_per_stage_s": timings,
         "backend_update_ms": {
