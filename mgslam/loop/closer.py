@@ -85,9 +85,11 @@ class LoopCloser:
         embedder: ImageEmbedder | None = None,
         warn: Callable[[str], None] = _stderr,
     ):
-        self.embedder = embedder if embedder is not None else make_embedder(config, warn)
-        clip = self.embedder.supports_text
-        self.tau_sim = float(config["tau_sim"] if clip else config["tau_sim_fallback"])
+        # the descriptor model (open_clip and torch: seconds) is built on the worker thread, so
+        # that tracking starts at once; every use of it comes after the worker began
+        self._config, self._warn = config, warn
+        self.embedder: ImageEmbedder | None = embedder
+        self.tau_sim = float(config["tau_sim"])
         self.r_recent = int(config["r_recent"])
         self.max_candidates = int(config["max_candidates"])
         self.cooldown = int(config["cooldown"])
@@ -155,7 +157,7 @@ class LoopCloser:
         )
         dim = self._matrix.shape[1] if len(self._matrix) else 0
         return KeyframeIndex(
-            descriptor=self.embedder.descriptor,
+            descriptor=self.descriptor,
             frames=np.array([e.frame for e in entries], dtype=np.int64),
             timestamps=np.array([e.timestamp for e in entries], dtype=np.float64),
             poses=poses,
@@ -166,13 +168,18 @@ class LoopCloser:
             else KeyframeIndex(descriptor="").thumbnails,
         )
 
+    @property
+    def descriptor(self) -> str:
+        """The descriptor's name ("" until the worker has built it)."""
+        return self.embedder.descriptor if self.embedder is not None else ""
+
     def write_index(self, path: str | Path, tracker: Tracker | None) -> None:
         self.index(tracker).write(path)
 
     def stats(self) -> dict[str, Any]:
         """What detection did: descriptor, keyframes, candidates and rejections by reason."""
         return {
-            "descriptor": self.embedder.descriptor,
+            "descriptor": self.descriptor,
             "tau_sim": self.tau_sim,
             "keyframes": len(self._entries),
             **{k: int(v) for k, v in sorted(self.counts.items())},
@@ -244,6 +251,10 @@ class LoopCloser:
     # worker thread --------------------------------------------------------------------------
     def _work(self) -> None:
         try:
+            if self.embedder is None:
+                self.embedder = make_embedder(self._config, self._warn)
+            if not self.embedder.supports_text:
+                self.tau_sim = float(self._config["tau_sim_fallback"])
             stop = False
             while not stop:
                 batch: list[_Entry] = []
