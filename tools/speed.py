@@ -2,7 +2,8 @@
 
 Runs reference, ours, reference, ... (``--pairs`` runs of ours), prints each pair and the medians
 (ours/reference ratio, frames/s, start-up time to the first tracked frame), and writes the record
-to docs/results/ (``--record FILE``; ``--no-record`` to skip). Without ``--sequence``: the built-in loop.
+to docs/results/ (``--record FILE``; ``--no-record`` to skip). Without ``--sequence``: the
+built-in loop.
 
     .venv/bin/python tools/speed.py                       # built-in loop, tracking only
     .venv/bin/python tools/speed.py --pairs 3 -- --no-loop
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(
             [
                 i,
-                round(p.ours_fps, 2),
+                round(p.ours_fps, 1),
                 *(round(r, 1) for r in p.reference_fps),
                 round(p.ratio, 3),
                 startup,
@@ -63,6 +64,17 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"median: ratio {s['ratio']:.3f} (ours {s['ours_fps']:.1f}, reference "
         f"{s['reference_fps']:.1f} frames/s), start-up {startup}"
+    )
+    rows.append(
+        [
+            "median",
+            round(s["ours_fps"], 1),
+            round(s["reference_fps"], 1),
+            "",
+            round(s["ratio"], 3),
+            startup,
+            "",
+        ]
     )
     if not args.no_record:
         command = " ".join(["tools/speed.py", *(argv if argv is not None else sys.argv[1:])])
