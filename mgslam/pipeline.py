@@ -12,7 +12,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from mgslam.backend.solvers import GraphBackend, make_backend
+from mgslam.backend import make_backend
+from mgslam.backend.solvers import GraphBackend
 from mgslam.camera import Intrinsics
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import make_flow

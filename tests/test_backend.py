@@ -6,7 +6,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from mgslam.backend.solvers import D, X, make_backend
+from mgslam.backend import make_backend
+from mgslam.backend.solvers import D, X
 from mgslam.factors import BatchKind, PairEdges, reprojection_residuals
 
 CALIB = (320.0, 300.0, 320.0, 240.0)

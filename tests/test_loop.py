@@ -334,7 +334,7 @@ def test_closer_joins_segments_with_a_loop_in_both_directions(views, lap, intrin
 def test_loop_batch_moves_isam2_estimate_towards_truth(scene, intrinsics) -> None:
     """On a short tracked graph, true loop edges between the last and first keyframe reduce
     their error against the ground truth."""
-    from mgslam.backend.solvers import make_backend
+    from mgslam.backend import make_backend
     from mgslam.data.frame import Frame
     from mgslam.frontend.flow import make_flow
     from mgslam.frontend.projection import reproject

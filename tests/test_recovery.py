@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from shared_data import SHARED_DATA
 
-from mgslam.backend import solvers
-from mgslam.backend.solvers import D, ISAM2Backend, X
+from mgslam.backend.isam2 import ISAM2Backend
+from mgslam.backend.solvers import D, X
 from mgslam.config import load_config
 from mgslam.data.memory import FrameList
 from mgslam.factors.batches import BatchKind
@@ -171,10 +171,10 @@ def test_a_solver_failure_mid_run_does_not_end_it(
     room: Callable[..., FrameList], tmp_path: Path, monkeypatch, capsys
 ) -> None:
     """The run goes on after the failure, counts it in the summary and warns in one line."""
-    made = solvers.ISAM2Backend._new_isam
+    made = ISAM2Backend._new_isam
     _FailingOnce.calls = 0
     monkeypatch.setattr(
-        solvers.ISAM2Backend, "_new_isam", lambda self: _FailingOnce(made(self), fail_at=25)
+        ISAM2Backend, "_new_isam", lambda self: _FailingOnce(made(self), fail_at=25)
     )
     reader = room(list(range(40)))
     result = run_slam(reader, _config(), tmp_path / "run", progress=False)

@@ -1,5 +1,4 @@
-"""No module over 500 lines and no function over 80 outside tests, but for the few named below
-that are still to be split (each is a known debt: new code keeps to the limits)."""
+"""No module over 500 lines and no function over 80 outside tests."""
 
 from __future__ import annotations
 
@@ -9,13 +8,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("mgslam", "factors", "configs", "tools")
 MODULE_LINES, FUNCTION_LINES = 500, 80
-# still to be split (the tracker into initializer, locator, keyframe policy and orchestrator)
-LONG_MODULES = {"mgslam/frontend/tracker.py", "mgslam/backend/solvers.py"}
-LONG_FUNCTIONS = {
-    "mgslam/frontend/tracker.py::_two_view_init",
-    "mgslam/frontend/tracker.py::_track",
-    "tools/bench_patchnet.py::main",
-}
 
 
 def _sources() -> list[Path]:
@@ -28,8 +20,7 @@ def test_modules_are_short() -> None:
         for f in _sources()
         if (n := len(f.read_text().splitlines())) > MODULE_LINES
     }
-    new = {name: n for name, n in long.items() if name not in LONG_MODULES}
-    assert not new, f"modules over {MODULE_LINES} lines: {new}"
+    assert not long, f"modules over {MODULE_LINES} lines: {long}"
 
 
 def test_functions_are_short() -> None:
@@ -40,5 +31,4 @@ def test_functions_are_short() -> None:
                 lines = node.end_lineno - node.lineno + 1
                 if lines > FUNCTION_LINES:
                     long[f"{file.relative_to(ROOT).as_posix()}::{node.name}"] = lines
-    new = {name: n for name, n in long.items() if name not in LONG_FUNCTIONS}
-    assert not new, f"functions over {FUNCTION_LINES} lines: {new}"
+    assert not long, f"functions over {FUNCTION_LINES} lines: {long}"

@@ -131,7 +131,7 @@ def test_euroc_still_camera_waits_for_parallax(tmp_path: Path) -> None:
 
 
 def test_patch_positions_replace_and_find() -> None:
-    from mgslam.frontend.tracker import PatchPositions
+    from mgslam.frontend.patch_graph import PatchPositions
 
     positions = PatchPositions()
     assert not positions.find(np.array([3]))[0].any()

@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -173,9 +174,7 @@ def slam_main(argv: list[str]) -> int:
     return 0
 
 
-def main() -> int:
-    if "--slam" in sys.argv[1:]:
-        return slam_main(sys.argv[1:])
+def _parse_args() -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", choices=("dpvo", "small"), default="dpvo")
     p.add_argument("--weights", help="checkpoint (default: random weights of --variant)")
@@ -184,43 +183,21 @@ def main() -> int:
     p.add_argument("--size", default="640x480", help="image WIDTHxHEIGHT")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--repeat", type=int, default=3)
-    args = p.parse_args()
-    torch.set_num_threads(max(1, args.threads))
-    try:
-        w, h = (int(v) for v in args.size.lower().split("x"))
-    except ValueError:
-        print(
-            f"bench_patchnet: error: --size must be WIDTHxHEIGHT, not {args.size!r}",
-            file=sys.stderr,
-        )
-        return 2
-    try:
-        if args.weights:
-            net, _ = load_checkpoint(args.weights)
-        else:
-            torch.manual_seed(0)
-            net = PatchNet(PatchNetConfig() if args.variant == "dpvo" else PatchNetConfig.small())
-    except MgslamError as exc:
-        print(f"bench_patchnet: error: {exc}", file=sys.stderr)
-        return 2
-    net.eval()
-    rng = np.random.default_rng(0)
-    n, m = args.window, args.patches
-    base = rng.integers(0, 256, (h + 40, w + 40), dtype=np.uint8)
-    images = {i: np.ascontiguousarray(base[i : i + h, 2 * i : 2 * i + w]) for i in range(n + 1)}
-    centres = {i: rng.uniform(8, [w - 9, h - 9], (m, 2)) for i in range(n + 1)}
-    flow = LearnedFlow(net, iterations=1)
-    newest = n
+    return p.parse_args()
 
-    def encode() -> None:
-        with torch.inference_mode():
-            net.encode(image_tensor(images[0]))
 
-    def frontend_flow() -> None:
-        for host in range(n):
-            c = centres[host]
-            flow.predict(images, np.full(m, host), np.full(m, newest), c, c + 2.0 * (newest - host))
+def _network(args: argparse.Namespace) -> PatchNet:
+    """The checkpoint of ``--weights``, else seeded random weights of ``--variant``."""
+    if args.weights:
+        return load_checkpoint(args.weights)[0]
+    torch.manual_seed(0)
+    return PatchNet(PatchNetConfig() if args.variant == "dpvo" else PatchNetConfig.small())
 
+
+def _window_update(
+    net: PatchNet, images: dict[int, np.ndarray], centres: dict[int, np.ndarray], n: int, m: int
+) -> tuple[Callable[[], None], int]:
+    """One update step of DPVO's window graph on the first ``n`` frames, and its edge count."""
     with torch.inference_mode():
         fmaps, imaps = zip(*(net.encode(image_tensor(images[i])) for i in range(n)), strict=True)
         fmap = torch.cat(fmaps)
@@ -249,9 +226,12 @@ def main() -> int:
         with torch.inference_mode():
             net.step(hidden, context, gmap, pyramid, jj, coords, ii, jj, kk)
 
-    ms_encode = timed(encode, args.repeat)
-    ms_frontend = timed(frontend_flow, args.repeat)
-    ms_window = timed(window_update, args.repeat)
+    return window_update, len(kk)
+
+
+def _report(net: PatchNet, w: int, h: int, n: int, m: int, edges: int, ms: list[float]) -> None:
+    """Print the milliseconds ``ms`` of encoding, frontend flow and window update."""
+    ms_encode, ms_frontend, ms_window = ms
     params = sum(p.numel() for p in net.parameters())
     print(
         f"patch network {net.cfg.dim}/{net.cfg.feature_dim}/{net.cfg.encoder_dim} "
@@ -261,9 +241,50 @@ def main() -> int:
     print(f"{'encode one frame (fnet + inet)':<52} {ms_encode:>9.1f}")
     label = f"frontend flow: {n} hosts x {m} patches -> new frame"
     print(f"{label:<52} {ms_frontend:>9.1f}")
-    label = f"window update: {n * m} patches x {n} frames ({len(kk)} edges)"
+    label = f"window update: {n * m} patches x {n} frames ({edges} edges)"
     print(f"{label:<52} {ms_window:>9.1f}")
     print(f"per new frame (encode + frontend flow): {ms_encode + ms_frontend:.1f} ms")
+
+
+def main() -> int:
+    if "--slam" in sys.argv[1:]:
+        return slam_main(sys.argv[1:])
+    args = _parse_args()
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        w, h = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        print(
+            f"bench_patchnet: error: --size must be WIDTHxHEIGHT, not {args.size!r}",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        net = _network(args)
+    except MgslamError as exc:
+        print(f"bench_patchnet: error: {exc}", file=sys.stderr)
+        return 2
+    net.eval()
+    rng = np.random.default_rng(0)
+    n, m = args.window, args.patches
+    base = rng.integers(0, 256, (h + 40, w + 40), dtype=np.uint8)
+    images = {i: np.ascontiguousarray(base[i : i + h, 2 * i : 2 * i + w]) for i in range(n + 1)}
+    centres = {i: rng.uniform(8, [w - 9, h - 9], (m, 2)) for i in range(n + 1)}
+    flow = LearnedFlow(net, iterations=1)
+    newest = n
+
+    def encode() -> None:
+        with torch.inference_mode():
+            net.encode(image_tensor(images[0]))
+
+    def frontend_flow() -> None:
+        for host in range(n):
+            c = centres[host]
+            flow.predict(images, np.full(m, host), np.full(m, newest), c, c + 2.0 * (newest - host))
+
+    window_update, edges = _window_update(net, images, centres, n, m)
+    ms = [timed(fn, args.repeat) for fn in (encode, frontend_flow, window_update)]
+    _report(net, w, h, n, m, edges, ms)
     return 0
 
 

@@ -70,7 +70,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 import gtsam
 import numpy as np
 
-from mgslam.backend.solvers import D, ISAM2Backend, X, key_symbol
+from mgslam.backend.isam2 import ISAM2Backend
+from mgslam.backend.solvers import D, X, key_symbol
 from mgslam.errors import MgslamError
 from mgslam.factors.batches import BatchKind
 

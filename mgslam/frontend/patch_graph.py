@@ -28,6 +28,39 @@ class EdgeSet:
         self.name = self.name or f"e{self.host}-{self.target}"
 
 
+class PatchPositions:
+    """Pixel positions of patches in one frame, looked up by patch id (sorted id arrays)."""
+
+    def __init__(self) -> None:
+        self.ids = np.zeros(0, dtype=np.int64)
+        self.xy = np.zeros((0, 2))
+
+    def update(self, ids: np.ndarray, xy: np.ndarray) -> None:
+        """Set the positions of patches ``ids`` (replacing any they had)."""
+        ids = np.concatenate([ids, self.ids])  # new first: np.unique keeps first occurrences
+        self.ids, first = np.unique(ids, return_index=True)
+        self.xy = np.concatenate([xy, self.xy])[first]
+
+    def find(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which of ``ids`` have a position, and the positions (rows of the others are junk)."""
+        if len(self.ids) == 0:
+            return np.zeros(len(ids), dtype=bool), np.zeros((len(ids), 2))
+        rows = np.minimum(np.searchsorted(self.ids, ids), len(self.ids) - 1)
+        return self.ids[rows] == ids, self.xy[rows]
+
+
+def pixel_colours(image: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """RGB colours (n, 3) of an RGB or grey ``image`` at the pixels nearest ``centres``."""
+    xy = np.round(centres).astype(int)
+    xy[:, 0] = np.clip(xy[:, 0], 0, image.shape[1] - 1)
+    xy[:, 1] = np.clip(xy[:, 1], 0, image.shape[0] - 1)
+    return (
+        image[xy[:, 1], xy[:, 0]]
+        if image.ndim == 3
+        else np.repeat(image[xy[:, 1], xy[:, 0], None], 3, 1)
+    )
+
+
 @dataclass
 class PatchGraph:
     """Frames, patches and edges of the tracker."""

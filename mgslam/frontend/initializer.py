@@ -1,0 +1,130 @@
+"""Two-view initialization: patches tracked frame to frame until they show enough parallax, then
+the essential matrix between the first and last frame gives their relative pose and the
+patches' depths (up to scale)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mgslam.data.frame import Frame
+from mgslam.frontend.flow import LKFlow
+from mgslam.frontend.locator import solve_pnp
+
+MIN_POINTS = 30  # tracks, essential-matrix inliers and triangulated points a geometry needs
+TRACKED = 0.2  # confidence below which a track is dropped
+MAX_ERROR_PX = 2.0  # reprojection error of a triangulated point in the last frame
+
+
+@dataclass
+class TwoView:
+    """The geometry of two frames: ``relative`` takes camera 0 to camera 1, ``points`` are the
+    tracks triangulated in camera 0, ``inliers`` the mask of the well-triangulated ones."""
+
+    relative: np.ndarray
+    points: np.ndarray
+    inliers: np.ndarray
+
+    def scaled(self, scale: float) -> TwoView:
+        """The same geometry with every length times ``scale``."""
+        relative = self.relative.copy()
+        relative[:3, 3] *= scale
+        return TwoView(relative, self.points * scale, self.inliers)
+
+
+def two_view_geometry(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    K: np.ndarray,
+) -> TwoView | None:
+    """Relative pose (unit translation) of the frames seeing pixels ``p0`` at ``p1``, and the
+    points triangulated in the first; None where the essential matrix fits too few of them."""
+    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
+    if inliers < MIN_POINTS:
+        return None
+    t = t.reshape(3) / np.linalg.norm(t)
+    t_10 = np.eye(4)  # camera 0 to camera 1
+    t_10[:3, :3] = R
+    t_10[:3, 3] = t
+    P0 = K @ np.eye(3, 4)
+    P1 = K @ t_10[:3]
+    hom = cv2.triangulatePoints(P0, P1, p0.T, p1.T)
+    pts = (hom[:3] / hom[3]).T
+    depth0 = pts[:, 2]
+    depth1 = (pts @ R.T + t)[:, 2]
+    ok = (mask.reshape(-1) > 0) & (depth0 > 0) & (depth1 > 0)
+    err = np.linalg.norm(
+        cv2.projectPoints(pts, cv2.Rodrigues(R)[0], t, K, None)[0].reshape(-1, 2) - p1, axis=1
+    )
+    ok &= err < MAX_ERROR_PX
+    if ok.sum() < MIN_POINTS:
+        return None
+    return TwoView(t_10, pts, ok)
+
+
+class Initializer:
+    """The frames buffered for a two-view initialization and the tracks of their patches."""
+
+    def __init__(self) -> None:
+        self.flow = LKFlow(window=21, levels=3)  # frame-to-frame tracks
+        self.frames: list[tuple[Frame, np.ndarray]] = []  # (frame, grey image), oldest first
+        self.tracks: list[np.ndarray] = []  # per buffered frame: (n, 2) track positions
+        self.confidence = np.zeros(0)  # per track: the lowest confidence along it
+
+    @property
+    def frame_indices(self) -> list[int]:
+        return [frame.index for frame, _ in self.frames]
+
+    def start(self, frame: Frame, grey: np.ndarray, points: np.ndarray) -> None:
+        """Start the buffer at ``frame`` with tracks from ``points``."""
+        self.frames = [(frame, grey)]
+        self.tracks = [points]
+        self.confidence = np.ones(len(points))
+
+    def add(self, frame: Frame, grey: np.ndarray) -> np.ndarray:
+        """Track into ``frame`` and buffer it; returns the mask of the tracks still held."""
+        tracked = self.flow.track(self.frames[-1][1], grey, self.tracks[-1], self.tracks[-1])
+        self.frames.append((frame, grey))
+        self.tracks.append(tracked.targets)
+        self.confidence = np.minimum(self.confidence, tracked.confidence)
+        return self.confidence > TRACKED
+
+    def parallax(self, good: np.ndarray) -> float:
+        """Median motion (px) of tracks ``good`` from the first buffered frame to the last."""
+        moved = np.linalg.norm(self.tracks[-1][good] - self.tracks[0][good], axis=1)
+        return float(np.median(moved))
+
+    def geometry(self, good: np.ndarray, K: np.ndarray) -> TwoView | None:
+        """The two-view geometry of the first and last buffered frames from tracks ``good``."""
+        return two_view_geometry(self.tracks[0][good], self.tracks[-1][good], K)
+
+    def choose_patches(
+        self, good: np.ndarray, view: TwoView, count: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The ``count`` best-conditioned triangulated tracks: their rows in the tracks and in
+        ``view.points``."""
+        rows = np.nonzero(good)[0][view.inliers]
+        order = np.argsort(-self.confidence[rows], kind="stable")[:count]
+        return rows[order], np.nonzero(view.inliers)[0][order]
+
+    def intermediate_poses(
+        self,
+        good: np.ndarray,
+        view: TwoView,
+        K: np.ndarray,
+    ) -> list[tuple[int, np.ndarray | None]]:
+        """Per buffered frame between the first and last: its index and its pose relative to the
+        first frame by PnP on the triangulated points (None where PnP fails)."""
+        rows = np.nonzero(good)[0][view.inliers]
+        return [
+            (frame.index, solve_pnp(view.points[view.inliers], track[rows], K, None)[0])
+            for (frame, _), track in zip(self.frames[1:-1], self.tracks[1:-1], strict=True)
+        ]
+
+    def clear(self) -> None:
+        self.frames, self.tracks = [], []
