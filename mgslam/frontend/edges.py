@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,6 +24,7 @@ MIN_EDGES = 3
 EdgeRequest = tuple[int, int, np.ndarray, np.ndarray]  # host, target, patch ids, guesses
 
 
+@dataclass
 class WindowEdges:
     """Places the edge batches; keeps the window batches' names, in order, until they are
     frozen, and in ``newest`` the measured positions of patches in the newest frame.
@@ -30,25 +32,15 @@ class WindowEdges:
     ``images`` (grey, by frame) and ``timings`` are the tracker's, read and added to in place.
     """
 
-    def __init__(
-        self,
-        graph: PatchGraph,
-        backend: GraphBackend,
-        projector: PatchProjector,
-        flow: PatchFlow,
-        images: Mapping[int, np.ndarray],
-        timings: dict[str, float],
-        huber: float,
-    ):
-        self.graph = graph
-        self.backend = backend
-        self.projector = projector
-        self.flow = flow
-        self.images = images
-        self.timings = timings
-        self.huber = huber
-        self.names: dict[str, None] = {}  # the window batches, in order
-        self.newest = PatchPositions()
+    graph: PatchGraph
+    backend: GraphBackend
+    projector: PatchProjector
+    flow: PatchFlow
+    images: Mapping[int, np.ndarray]
+    timings: dict[str, float]
+    huber: float
+    names: dict[str, None] = field(default_factory=dict, init=False)  # window batches, in order
+    newest: PatchPositions = field(default_factory=PatchPositions, init=False)
 
     def pair_edges(self, ids: np.ndarray, targets: np.ndarray, weights: np.ndarray) -> PairEdges:
         """The measurements of edges from patches ``ids`` (one host) to their flow targets."""

@@ -26,22 +26,15 @@ class Keyframe:
     path: str | None
 
 
+@dataclass
 class KeyframePolicy:
     """Chooses the frames of the graph that are no keyframes, by the patches' pixel motion."""
 
-    def __init__(
-        self,
-        graph: PatchGraph,
-        backend: GraphBackend,
-        projector: PatchProjector,
-        threshold: float,
-        rotation_weight: float,
-    ):
-        self.graph = graph
-        self.backend = backend
-        self.projector = projector
-        self.threshold = threshold
-        self.rotation_weight = rotation_weight
+    graph: PatchGraph
+    backend: GraphBackend
+    projector: PatchProjector
+    threshold: float  # mean pixel motion below which a frame is dropped
+    rotation_weight: float
 
     def redundant(self, frames: list[int], kept: int | None) -> tuple[int, int] | None:
         """DPVO's rule on the segment's ``frames``: the fourth newest goes where its neighbours

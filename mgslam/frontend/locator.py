@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import gtsam
@@ -96,36 +96,30 @@ class MotionState:
     lost_run: int  # frames lost since the previous keyframe
 
 
+@dataclass
 class Locator:
     """Locates new frames against the patches of the current segment.
 
     ``images`` (grey, by frame) and ``timings`` are the tracker's, read and added to in place.
     """
 
-    def __init__(
-        self,
-        graph: PatchGraph,
-        backend: GraphBackend,
-        projector: PatchProjector,
-        images: Mapping[int, np.ndarray],
-        timings: dict[str, float],
-        K: np.ndarray,
-        coarse_patches: int,
-        min_inliers: int,
-    ):
-        self.graph = graph
-        self.backend = backend
-        self.projector = projector
-        self.images = images
-        self.timings = timings
-        self.K = K
-        self.coarse_patches = coarse_patches
-        self.min_inliers = min_inliers
-        # frame-to-frame alignment that locates a new frame: PnP RANSAC rejects its outliers, so
-        # it skips the forward-backward check (half the cost)
-        self.align_flow = LKFlow(window=21, levels=3, backward=False)
-        self.relocate_flow = LKFlow(window=21, levels=5)  # from no guess: large motions
-        self._sharpness_of: dict[int, float] = {}  # frame -> image sharpness (relocalization)
+    graph: PatchGraph
+    backend: GraphBackend
+    projector: PatchProjector
+    images: Mapping[int, np.ndarray]
+    timings: dict[str, float]
+    K: np.ndarray
+    coarse_patches: int  # patches aligned from the previous frame
+    min_inliers: int  # PnP inliers that locate a frame
+    # frame-to-frame alignment that locates a new frame: PnP RANSAC rejects its outliers, so
+    # it skips the forward-backward check (half the cost)
+    align_flow: LKFlow = field(
+        default_factory=lambda: LKFlow(window=21, levels=3, backward=False), init=False
+    )
+    relocate_flow: LKFlow = field(  # from no guess: large motions
+        default_factory=lambda: LKFlow(window=21, levels=5), init=False
+    )
+    _sharpness_of: dict[int, float] = field(default_factory=dict, init=False)  # by frame
 
     def locate(
         self,

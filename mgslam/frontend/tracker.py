@@ -33,7 +33,7 @@ from mgslam.factors.gauge import make_distance_factor
 from mgslam.frontend.edges import WindowEdges
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.flow_types import PatchFlow
-from mgslam.frontend.initializer import Initializer, TwoView
+from mgslam.frontend.initializer import MIN_POINTS, Initializer, TwoView
 from mgslam.frontend.keyframes import Keyframe, KeyframePolicy
 from mgslam.frontend.locator import Locator, MotionState, predict_pose
 from mgslam.frontend.patch_graph import PatchGraph, pixel_colours
@@ -82,7 +82,6 @@ class Tracker:
         self.intrinsics = intrinsics
         self.calib = intrinsics.vector
         self.backend = backend
-        self.flow = flow
         self.sampler = sampler
         self.huber = huber
         self.depth_prior_rel = depth_prior_rel
@@ -221,6 +220,7 @@ class Tracker:
 
     # initialization ---------------------------------------------------------------------------
     def _initialize_step(self, frame: Frame, grey: np.ndarray) -> None:
+        """Buffer ``frame`` for the two-view initialization; try it once there is parallax."""
         cfg, init = self.cfg, self.initializer
         reference, relative = self._anchor if self.relocalizing else (None, None)
         self.records.append(
@@ -231,7 +231,7 @@ class Tracker:
             return
         good = init.add(frame, grey)
         waited = len(init.frames) > 4 * cfg["init_frames"]
-        if good.sum() < 30:
+        if good.sum() < MIN_POINTS:
             self._restart_initialization(frame, grey)
         elif init.parallax(good) < cfg["init_min_parallax"]:
             if waited:
