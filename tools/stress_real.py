@@ -3,10 +3,12 @@
 Each run is its own ``mgslam run PATH --no-map --seed S --quiet`` process (so that a crash of any
 kind is an outcome, not the end of the check); the table lists per sequence the runs that ended
 early, the solver recoveries (``summary.json`` ``solver_recoveries``), segments, loops and the
-ATE spread. Exit status 1 if any run ended early.
+ATE spread; ``--record FILE`` puts the table on record (docs/results/, for the README). Exit
+status 1 if any run ended early.
 
     .venv/bin/python tools/stress_real.py                      # ../shared/data/real, seeds 0-9
     .venv/bin/python tools/stress_real.py --seeds 5 --only kitti --jobs 2
+    .venv/bin/python tools/stress_real.py --seeds 4 --record docs/results/real-loop.json
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mgslam.bench.record import make_record, write_record
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "real"
 
@@ -36,6 +40,8 @@ class Outcome:
     segments: int
     unjoined: int  # segments no loop joined to an older one
     loops: int
+    posed: float  # fraction of the frames with a pose
+    lost: int  # frames tracking lost
     ate_m: float | None
 
 
@@ -77,14 +83,21 @@ def run_once(path: Path, seed: int, work: Path, extra: list[str]) -> Outcome:
         len(summary.get("segments", [])),
         max(len(summary.get("segments", [])) - len(summary.get("joins", [])) - 1, 0),
         len(summary.get("loops", [])),
+        summary.get("frames_with_pose", 0) / max(summary.get("frames", 0), 1),
+        len(summary.get("lost_frames", [])),
         ate.get("ate.rmse"),
     )
 
 
-def format_table(outcomes: list[Outcome]) -> str:
-    columns = ["sequence", "runs", "ended early", "recoveries", "segments", "unjoined", "loops"]
-    rows = ["| " + " | ".join([*columns, "ATE median (min-max)"]) + " |"]
-    rows.append("|" + " --- |" * (len(columns) + 1))
+COLUMNS = [
+    "sequence", "runs", "ended early", "recoveries", "lost frames", "posed (least)", "segments",
+    "unjoined", "loops", "ATE median (min-max)",
+]  # fmt: skip
+
+
+def table_rows(outcomes: list[Outcome]) -> list[list[str | int]]:
+    """One row of cells per sequence (``COLUMNS``)."""
+    rows: list[list[str | int]] = []
     for name in dict.fromkeys(o.sequence for o in outcomes):
         mine = [o for o in outcomes if o.sequence == name]
         ates = np.array([o.ate_m for o in mine if o.ate_m is not None], dtype=np.float64)
@@ -95,13 +108,26 @@ def format_table(outcomes: list[Outcome]) -> str:
         )
         early = [o.seed for o in mine if not o.finished]
         rows.append(
-            f"| {name} | {len(mine)} | {len(early)}{' (seeds ' + str(early) + ')' if early else ''}"
-            f" | {sum(o.recoveries for o in mine)} | "
-            f"{min(o.segments for o in mine)}-{max(o.segments for o in mine)} | "
-            f"{sum(o.unjoined for o in mine)} | "
-            f"{min(o.loops for o in mine)}-{max(o.loops for o in mine)} | {spread} |"
+            [
+                name,
+                len(mine),
+                f"{len(early)}{' (seeds ' + str(early) + ')' if early else ''}",
+                sum(o.recoveries for o in mine),
+                sum(o.lost for o in mine),
+                f"{min(o.posed for o in mine) * 100:.1f} %",
+                f"{min(o.segments for o in mine)}-{max(o.segments for o in mine)}",
+                sum(o.unjoined for o in mine),
+                f"{min(o.loops for o in mine)}-{max(o.loops for o in mine)}",
+                spread,
+            ]
         )
-    return "\n".join(rows)
+    return rows
+
+
+def format_table(outcomes: list[Outcome]) -> str:
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
+    lines += ["| " + " | ".join(map(str, row)) + " |" for row in table_rows(outcomes)]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="sequences whose name contains this")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once")
     parser.add_argument("--work", type=Path, help="run folders (default: a temporary folder)")
+    parser.add_argument("--record", type=Path, help="put the table on record in this JSON file")
     parser.add_argument(
         "extra", nargs="*", help="more arguments for mgslam run (after --), e.g. -- --no-loop"
     )
@@ -135,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
             f"{o.segments} segments ({o.unjoined} unjoined), {o.recoveries} recoveries"
         )
     print(format_table(outcomes))
+    if args.record:
+        command = " ".join(["tools/stress_real.py", *(argv if argv is not None else sys.argv[1:])])
+        record = make_record("table", command, ROOT, columns=COLUMNS, rows=table_rows(outcomes))
+        print(f"wrote {write_record(args.record, record)}")
     return 0 if all(o.finished for o in outcomes) else 1
 
 
