@@ -9,9 +9,7 @@ data:
 
 frontend:
   patches_per_frame: 96     # DPVO default
-  patch_size: 3
   optimization_window: 10   # frames whose poses the front-end window optimizes
-  removal_window: 22        # DPVO removal window
   patch_lifetime: 13        # frames a patch is connected forward
   backward_frames: 0        # previous frames each new frame's patches are measured into (DPVO's backward edges)
   keyframe_threshold: 25.0  # px mean flow below which a frame is dropped (DPVO: 15 at 1/4 res)
@@ -61,6 +59,9 @@ loop:
   max_error: 2.0            # px (at 640 px width): RANSAC / Sampson threshold
   max_candidates: 3         # best candidates verified per keyframe
   cooldown: 3               # keyframes after a verified loop that are not searched
+  max_loops: 3              # verified candidates of a keyframe that become loop batches
+  remeasure_edges: 6000     # after a loop: frozen edges measured anew at the corrected poses (0: none)
+  remeasure_threshold: 1.5  # px a frozen batch's reprojection must move to be measured anew
   batch_size: 8             # keyframes embedded together
   iterations: 1             # relinearize-and-solve rounds of the global optimization per loop
 

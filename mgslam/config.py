@@ -84,12 +84,10 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class FrontendConfig:
-    """The patch graph and tracker (``removal_window`` is read by nothing yet)."""
+    """The patch graph and tracker."""
 
     patches_per_frame: int = _f(lo=1)
-    patch_size: int = _f(lo=1)
     optimization_window: int = _f(lo=1)
-    removal_window: int = _f(lo=1)
     patch_lifetime: int = _f(lo=1)
     backward_frames: int = _f(lo=0)
     keyframe_threshold: float = _f(lo=0)
@@ -151,6 +149,9 @@ class LoopConfig:
     max_error: float = _f(**POSITIVE)
     max_candidates: int = _f(lo=1)
     cooldown: int = _f(lo=0)
+    max_loops: int = _f(lo=1)
+    remeasure_edges: int = _f(lo=0)
+    remeasure_threshold: float = _f(lo=0)
     batch_size: int = _f(lo=1)
     iterations: int = _f(lo=1)
 

@@ -296,7 +296,10 @@ BAD_INPUT: list[BadInput] = [
     BadInput("run: missing --config", lambda i: _run_missing_config(i)),
     BadInput(
         "run: --set wrong type",
-        lambda i: (_run(i, i.tum(), "--set", "frontend.patch_size=big"), "frontend.patch_size"),
+        lambda i: (
+            _run(i, i.tum(), "--set", "frontend.patch_lifetime=big"),
+            "frontend.patch_lifetime",
+        ),
     ),
     BadInput(
         "run: --set unknown key",

@@ -16,6 +16,7 @@ from mgslam.errors import MgslamError
 from mgslam.factors.batches import BatchKind
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.patch_graph import PatchGraph
+from mgslam.frontend.remeasure import Remeasured
 from mgslam.frontend.tracker import Keyframe
 from mgslam.loop.closer import LoopCloser
 from mgslam.loop.detection import LoopVerifier, find_candidates
@@ -100,6 +101,7 @@ class FakeTracker:
 
         self.joins: list[tuple[int, int]] = []
         self.removed: list[str] = []
+        self.remeasured: list[list[str]] = []  # the loop batches of each re-measurement
 
     def map_of(self, frame: int) -> int:
         segment = sum(start <= frame for start in self.segment_starts) - 1
@@ -117,6 +119,10 @@ class FakeTracker:
 
     def optimize_global(self, iterations: int = 3) -> None:
         self.optimized += 1
+
+    def remeasure_graph(self, images, always=(), budget=0, threshold=0.0) -> Remeasured:
+        self.remeasured.append(sorted(always))
+        return Remeasured(self.remeasured[-1])
 
 
 def _loop_config(**changes):
@@ -285,7 +291,7 @@ def test_closer_adds_both_directions_for_a_revisit(views, lap, intrinsics) -> No
     )
     _feed(closer, tracker, [views[i] for i in order], lap[order])
     closer.finish(tracker)
-    assert tracker.optimized == len(closer.loops) >= 1
+    assert tracker.optimized == 2 * len(closer.loops) >= 2  # before and after re-measuring
     first = closer.loops[0]
     assert first["frames"] == [4, 0]
     assert first["inliers"] >= 30 and first["similarity"] > 0.6

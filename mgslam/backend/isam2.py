@@ -291,6 +291,17 @@ class ISAM2Backend(GraphBackend):
             f"recovery{len(self.recoveries)}-{len(self.registry)}", BatchKind.PRIOR, factors
         )
 
+    def prefetch(self) -> None:
+        """Read every variable's estimate at once (one back-substitution over the whole tree);
+        cheaper than one by one before reading most of them (a re-measurement after a loop)."""
+        values = self.isam.calculateEstimate()
+        for key in values.keys():
+            if key not in self._estimates:
+                if key_symbol(key)[0] == "x":
+                    self._estimates[key] = values.atPose3(key).matrix()
+                else:
+                    self._estimates[key] = values.atVector(key)
+
     # iSAM2 gives single estimates cheaply; the tracker reads a few dozen of them per frame,
     # many twice, so they are kept until the next update
     def _current_pose(self, key: int) -> np.ndarray:

@@ -190,6 +190,14 @@ class GraphBackend:
     def _edge_factors(self, batches: list[EdgeBatch]) -> list[gtsam.NonlinearFactor]:
         return [make_pair_factor(X(b.host), X(b.target), D(b.host), b.edges) for b in batches]
 
+    def remeasure(self, name: str, edges: PairEdges) -> None:
+        """Swap the measurements of edge batch ``name`` (frozen ones too) for ``edges``, measured
+        anew at a corrected estimate (after a loop closure)."""
+        old = self.edge_batches[name]
+        batch = EdgeBatch(old.host, old.target, edges)
+        self.edge_batches[name] = batch
+        self.registry.relinearize(name, self._edge_factors([batch]))
+
     def freeze(self, names: Iterable[str]) -> None:
         """Freeze batches ``names``: they stay in the graph, no longer replaced."""
         for name in names:
@@ -205,6 +213,9 @@ class GraphBackend:
     def relinearize(self, kinds: Iterable[BatchKind] | None = None, rigid: bool = False) -> int:
         """Relinearize edge batches whose estimate moved (a no-op for nonlinear solvers)."""
         return 0
+
+    def prefetch(self) -> None:
+        """Make the next reads of most estimates cheap (a no-op where they are)."""
 
     def num_factors(self) -> int:
         return self.registry.num_factors()

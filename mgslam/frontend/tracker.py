@@ -44,6 +44,7 @@ from mgslam.frontend.records import (
     graph_trajectory,
     rebase_dropped,
 )
+from mgslam.frontend.remeasure import Remeasured, remeasure
 from mgslam.frontend.sampler import PatchSampler
 from mgslam.geometry import invert_pose
 from mgslam.trajectory import Trajectory
@@ -206,6 +207,16 @@ class Tracker:
                 break
             self.backend.update()
         self.stats.timings["loop_optimization"] += time.perf_counter() - t
+
+    def remeasure_graph(
+        self, images: Mapping[int, np.ndarray], always: Iterable[str] = (), budget: int = 6000,
+        threshold: float = 1.5,
+    ) -> Remeasured:  # fmt: skip
+        """The back-end graph measured anew at the corrected estimate after a loop closure
+        (``mgslam.frontend.remeasure``) from grey keyframe ``images``; optimize after it."""
+        done = remeasure(self.edges, {**images, **self.images}, always, budget, threshold)
+        self.stats.timings["loop_remeasure"] += done.seconds
+        return done
 
     def trajectory(self) -> Trajectory:
         """Every processed frame's pose (keyframes from the backend, others relative to them)."""

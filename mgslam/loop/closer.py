@@ -1,10 +1,12 @@
 """The loop closer: a keyframe listener of the tracker with an embedding/verification worker.
 
 On the tracking thread the listener only queues the keyframe (image, patch centres) and applies
-the loops verified for older keyframes: loop batches in both directions, then the global
-optimization. The worker embeds queued keyframes in fixed batches of ``batch_size``, searches
-candidates among the older keyframes and verifies them (flow magnitude, pycolmap two-view
-geometry).
+the loops verified for older keyframes: loop batches in both directions for every verified
+candidate of a keyframe (at most ``max_loops``), the global optimization, then the back-end
+graph measured anew at the corrected poses (the loop batches and the frozen batches the
+correction moved, at most ``remeasure_edges`` edges) and optimized again. The worker embeds
+queued keyframes in fixed batches of ``batch_size``, searches candidates among the older
+keyframes and verifies them (flow magnitude, pycolmap two-view geometry).
 
 The schedule does not depend on thread timing, so runs repeat exactly: the loops of the keyframe
 at position ``p`` are applied when the keyframe at ``p + batch_size`` arrives (the tracking thread
@@ -17,6 +19,7 @@ import math
 import queue
 import sys
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -93,6 +96,9 @@ class LoopCloser:
         self.r_recent = int(config["r_recent"])
         self.max_candidates = int(config["max_candidates"])
         self.cooldown = int(config["cooldown"])
+        self.max_loops = int(config["max_loops"])
+        self.remeasure_edges = int(config["remeasure_edges"])
+        self.remeasure_threshold = float(config["remeasure_threshold"])
         self.batch_size = max(int(config["batch_size"]), 1)
         self.iterations = int(config["iterations"])
         self.verifier = LoopVerifier(
@@ -101,6 +107,7 @@ class LoopCloser:
         self.loops: list[dict[str, Any]] = []
         self.counts: Counter[str] = Counter()
         self._entries: list[_Entry] = []
+        self._greys: dict[int, np.ndarray] = {}  # every keyframe's grey image, by frame
         self._matrix = np.zeros((0, 0), dtype=np.float32)
         self._last_loop: int | None = None  # entry position of the last verified new keyframe
         self._queue: queue.Queue[_Entry | None] = queue.Queue()
@@ -117,13 +124,14 @@ class LoopCloser:
         """Keyframe listener: queue the keyframe, close the loops verified meanwhile."""
         self._check_worker()
         ids = np.asarray(keyframe.patches, dtype=np.int64)
+        grey = self._greys[keyframe.frame] = to_grey(keyframe.image)
         self._queue.put(
             _Entry(
                 keyframe.frame,
                 float(keyframe.timestamp),
                 keyframe.path or "",
                 keyframe.image,
-                to_grey(keyframe.image),
+                grey,
                 thumbnail(keyframe.image),
                 ids,
                 tracker.graph.centre[ids].copy(),
@@ -199,17 +207,66 @@ class LoopCloser:
         with self._progress:
             while self._done < searched and self._error is None and self._thread.is_alive():
                 self._progress.wait(timeout=0.5)
-            ready = [p for position, p in self._proposals if position < searched]
+            ready = [(pos, p) for pos, p in self._proposals if pos < searched]
             self._proposals = [(pos, p) for pos, p in self._proposals if pos >= searched]
         self._check_worker()
-        for proposal in ready:
-            self._apply(tracker, proposal)
+        for position in dict.fromkeys(pos for pos, _ in ready):
+            self._apply(tracker, [p for pos, p in ready if pos == position])
 
-    def _apply(self, tracker: Tracker, p: LoopProposal) -> None:
-        """Add both directions' loop batches and optimize globally; record the correction."""
+    def _apply(self, tracker: Tracker, proposals: list[LoopProposal]) -> None:
+        """Add the loop batches of one keyframe's verified loops, optimize globally, measure the
+        back-end graph anew at the corrected poses and optimize again; record each loop."""
+        start = time.perf_counter()
+        frame = proposals[0].new.frame
+        before = tracker.backend.pose(frame)
+        added = [(p, *self._add(tracker, p)) for p in proposals]
+        added = [(p, names, joined) for p, names, joined in added if names]
+        if not added:
+            return
+        joined = any(j for _, _, j in added)
+        tracker.optimize_global(self.iterations + (JOIN_ITERATIONS if joined else 0))
+        remeasured: dict[str, float] = {}
+        if self.remeasure_edges > 0:
+            names = [name for _, batch_names, _ in added for name in batch_names]
+            done = tracker.remeasure_graph(
+                self._greys, names, self.remeasure_edges, self.remeasure_threshold
+            )
+            if done.batches:
+                tracker.optimize_global(self.iterations)
+            remeasured = {
+                "batches": done.batches,
+                "edges": done.edges,
+                "seconds": done.seconds,
+                "select_seconds": done.select_seconds,
+            }
+        seconds = time.perf_counter() - start
+        after = tracker.backend.pose(frame)
+        for p, names, _ in added:
+            self.loops.append(
+                {
+                    "frames": [int(p.new.frame), int(p.old.frame)],
+                    "timestamps": [p.new.timestamp, p.old.timestamp],
+                    "similarity": round(p.similarity, 4),
+                    "inliers": int(p.forward.inliers),
+                    "flow_px": round(p.forward.flow_px, 2),
+                    "edges": int(
+                        np.count_nonzero(p.forward.confidences > 0)
+                        + np.count_nonzero(p.reverse_confidences > 0)
+                    ),
+                    "batches": names,
+                    "correction_m": float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
+                    "correction_deg": rotation_angle_deg(before, after),
+                    "correction_s": seconds,  # of all loops of the keyframe together
+                    "remeasured": remeasured,
+                }
+            )
+
+    def _add(self, tracker: Tracker, p: LoopProposal) -> tuple[list[str], bool]:
+        """Both directions' loop batches of a verified loop, and whether it joined two maps; none
+        where a loop between two maps keeps only one direction (it cannot place one map onto
+        the other)."""
         new, old = p.new, p.old
         joining = tracker.map_of(new.frame) != tracker.map_of(old.frame)
-        before = tracker.backend.pose(new.frame)
         batches = []
         for host, target, ids, targets, conf in (
             (new, old, new.patch_ids, p.forward.targets, p.forward.confidences),
@@ -219,34 +276,15 @@ class LoopCloser:
                 batches.append(tracker.add_loop_edges(host.frame, target.frame, ids, targets, conf))
             except ValueError:  # too few confident edges in this direction
                 self.counts["directions_dropped"] += 1
-        if joining and len(batches) < 2:  # one direction cannot place a map onto another
+        if joining and len(batches) < 2:
             for name in batches:
                 tracker.remove_loop_edges(name)
             self.counts["rejected_segments"] += 1
-            return
-        if not batches:
-            return
+            return [], False
         if joining:
             tracker.join_maps(new.frame, old.frame)
             self.counts["joins"] += 1
-        tracker.optimize_global(self.iterations + (JOIN_ITERATIONS if joining else 0))
-        after = tracker.backend.pose(new.frame)
-        self.loops.append(
-            {
-                "frames": [int(new.frame), int(old.frame)],
-                "timestamps": [new.timestamp, old.timestamp],
-                "similarity": round(p.similarity, 4),
-                "inliers": int(p.forward.inliers),
-                "flow_px": round(p.forward.flow_px, 2),
-                "edges": int(
-                    np.count_nonzero(p.forward.confidences > 0)
-                    + np.count_nonzero(p.reverse_confidences > 0)
-                ),
-                "batches": batches,
-                "correction_m": float(np.linalg.norm(after[:3, 3] - before[:3, 3])),
-                "correction_deg": rotation_angle_deg(before, after),
-            }
-        )
+        return batches, joining
 
     # worker thread --------------------------------------------------------------------------
     def _work(self) -> None:
@@ -270,11 +308,11 @@ class LoopCloser:
                 for entry, vector in zip(batch, vectors, strict=True):
                     entry.image = None
                     entry.embedding = vector
-                    proposal = self._detect(entry)
+                    proposals = self._detect(entry)
                     self._append(entry)
                     with self._progress:
-                        if proposal is not None:
-                            self._proposals.append((len(self._entries) - 1, proposal))
+                        position = len(self._entries) - 1
+                        self._proposals.extend((position, p) for p in proposals)
                         self._done = len(self._entries)
                         self._progress.notify_all()
         except BaseException as exc:  # noqa: BLE001 - handed to the tracking thread
@@ -287,15 +325,19 @@ class LoopCloser:
         row = entry.embedding[None].astype(np.float32)
         self._matrix = row if len(self._matrix) == 0 else np.concatenate([self._matrix, row])
 
-    def _detect(self, entry: _Entry) -> LoopProposal | None:
-        """Search and verify candidates of ``entry`` among the entries before it."""
+    def _detect(self, entry: _Entry) -> list[LoopProposal]:
+        """Search and verify candidates of ``entry`` among the entries before it: every one
+        that passes, best first, at most ``max_loops``."""
         position = len(self._entries)
         if self._last_loop is not None and position - self._last_loop <= self.cooldown:
-            return None
+            return []
         candidates = find_candidates(
             self._matrix, entry.embedding, self.r_recent, self.tau_sim, self.max_candidates
         )
+        proposals = []
         for row, similarity in candidates:
+            if len(proposals) >= self.max_loops:
+                break
             self.counts["candidates"] += 1
             old = self._entries[row]
             result = self.verifier.verify(entry.grey, old.grey, entry.centres)
@@ -308,5 +350,5 @@ class LoopCloser:
             )
             self.counts["verified"] += 1
             self._last_loop = position
-            return LoopProposal(entry, old, similarity, result, targets, conf)
-        return None
+            proposals.append(LoopProposal(entry, old, similarity, result, targets, conf))
+        return proposals
