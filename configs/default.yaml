@@ -39,7 +39,7 @@ flow:
 
 backend:
   kind: isam2               # isam2 | batch
-  huber: 1.5                # px; 0 disables the robust loss
+  huber: 1.5                # px at 640 px width, scaled with it (1024: 2.4); 0 disables the robust loss
   relinearize_threshold: 0.05         # pose change (rad, map units) that relinearizes a batch
   depth_relinearize_threshold: 0.05   # the same for inverse depths
   loop_relinearize_threshold: 0.2     # relative-pose change that does so after a loop closure

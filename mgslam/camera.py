@@ -6,6 +6,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+REFERENCE_WIDTH = 640.0  # px: the image width pixel thresholds of the configs are given for
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -30,6 +32,12 @@ class Intrinsics:
     def vector(self) -> np.ndarray:
         """(fx, fy, cx, cy) as a float array."""
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
+
+    @property
+    def pixel_scale(self) -> float:
+        """This image's width over ``REFERENCE_WIDTH``: pixel thresholds given for 640 px wide
+        images are multiplied by it, so that they mean the same angle at any resolution."""
+        return self.width / REFERENCE_WIDTH
 
     @property
     def is_distorted(self) -> bool:

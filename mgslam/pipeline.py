@@ -51,7 +51,7 @@ def build_pipeline(
         backend,
         make_flow(config["flow"]),
         make_sampler(front["sampler"], front["border"], seed, mapper),
-        huber=back["huber"],
+        huber=back["huber"] * intrinsics.pixel_scale,
         depth_prior_rel=back["depth_prior_sigma"],
         pose_prior_sigma=back["pose_prior_sigma"],
         scale_prior_sigma=back["scale_prior_sigma"],
