@@ -87,21 +87,17 @@ def _sample(image: np.ndarray, centres: np.ndarray, side: int) -> np.ndarray:
     return out.reshape(n, side, side).astype(np.float32)
 
 
-def _box(values: np.ndarray, square: bool = False) -> np.ndarray:
-    """Sums of every PATCH x PATCH box (of squares with ``square``) of (n, S, S) ->
-    (n, 2R+1, 2R+1): one OpenCV box filter over the stacked windows, keeping only the boxes
-    inside one window (sums of integer grey levels: exact in float32)."""
-    n, side, _ = values.shape
-    k, r = 2 * RADIUS + 1, PATCH // 2
-    box = cv2.sqrBoxFilter if square else cv2.boxFilter
-    sums = box(
-        np.ascontiguousarray(values).reshape(n * side, side),
-        -1,
-        (PATCH, PATCH),
-        normalize=False,
-        borderType=cv2.BORDER_CONSTANT,
-    )
-    return sums.reshape(n, side, side)[:, r : r + k, r : r + k]
+def _box(values: np.ndarray) -> np.ndarray:
+    """Sums of every PATCH x PATCH box of (n, S, S) -> (n, 2R+1, 2R+1) (separable sums; not
+    OpenCV's box filter, whose worker threads spin between these small calls)."""
+    k = 2 * RADIUS + 1
+    rows = values[:, :, 0:k].copy()
+    for i in range(1, PATCH):
+        rows += values[:, :, i : i + k]
+    out = rows[:, 0:k].copy()
+    for i in range(1, PATCH):
+        out += rows[:, i : i + k]
+    return out
 
 
 def _ncc(host: np.ndarray, window: np.ndarray) -> np.ndarray:
@@ -114,7 +110,7 @@ def _ncc(host: np.ndarray, window: np.ndarray) -> np.ndarray:
     # sum((w - mean) * hc) = sum(w * hc) since hc has zero mean
     blocks = np.ascontiguousarray(sliding_window_view(window, (PATCH, PATCH), axis=(1, 2)))
     dot = np.matmul(blocks.reshape(n, k * k, PATCH * PATCH), hc.reshape(n, PATCH * PATCH, 1))
-    s1, s2 = _box(window), _box(window, square=True)
+    s1, s2 = _box(window), _box(window * window)
     var = np.maximum(s2 - s1 * s1 / (PATCH * PATCH), 0.0)
     return dot.reshape(n, k, k) / (hn[:, None, None] * (np.sqrt(var) + _EPS))
 
