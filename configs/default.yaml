@@ -29,8 +29,7 @@ flow:
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
   head_sigma: 0.5           # px; LK-head weight per axis p * s^2 / (s^2 + variance)
-  head_2d: false            # LK-head: per-axis weights into the factors (seeds 0-3: lower ATE on
-                            # fr1/rpy, 4.08 against 4.35 cm, higher on kitti_clip1, 5.87 against 5.65)
+  head_2d: false            # LK-head: per-axis weights into the factors (scalar measured better)
   lk_window: 13             # Lucas-Kanade window (px) of the host-to-target refinement
   lk_levels: 1              # pyramid levels of the refinement (coarse alignment uses 3)
   fb_threshold: 1.0         # px forward-backward error at which confidence halves

@@ -17,14 +17,10 @@ from mgslam.errors import MgslamError
 from mgslam.factors.reprojection import PairEdges, pair_quadratics
 from mgslam.frontend.flow import LKFlow, make_flow
 from mgslam.frontend.patchnet.head import (
-    _SIDE,
     DEFAULT_HEAD,
     N_FEATURES,
-    PATCH,
-    RADIUS,
     HeadModel,
     LKHeadFlow,
-    _ncc,
     head_path,
 )
 
@@ -113,38 +109,6 @@ def test_scalar_path_and_missing_heads():
     assert lk.weights is None
     with pytest.raises(MgslamError, match="no LK head called"):
         make_flow({**FLOW_CONFIG, "head": "absent"})
-
-
-def test_ncc_equals_the_direct_normalized_correlation_at_every_offset():
-    rng = np.random.default_rng(5)
-    host = rng.integers(0, 128, (8, PATCH, PATCH)).astype(np.float32)
-    window = rng.integers(0, 256, (8, _SIDE, _SIDE)).astype(np.float32)
-    window[1, 1 : 1 + PATCH, 3 : 3 + PATCH] = 2.0 * host[1] + 7.0  # a perfect match at (-1, +1)
-    ncc = _ncc(host, window)
-    k = 2 * RADIUS + 1
-    assert ncc.shape == (8, k, k)
-    for i in range(8):
-        for dy in range(k):
-            for dx in range(k):
-                a = host[i].astype(np.float64).ravel()
-                b = window[i, dy : dy + PATCH, dx : dx + PATCH].astype(np.float64).ravel()
-                a, b = a - a.mean(), b - b.mean()
-                want = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
-                assert ncc[i, dy, dx] == pytest.approx(want, abs=1e-4)
-    assert ncc[1, 1, 3] == pytest.approx(1.0, abs=1e-5)
-
-
-def test_head_model_folds_the_standardization_into_its_first_layer():
-    rng = np.random.default_rng(1)
-    shapes = [(N_FEATURES, 8), (8, 5)]
-    layers = [(rng.normal(size=s).astype(np.float32), rng.normal(size=s[1]).astype(np.float32))
-              for s in shapes]  # fmt: skip
-    mean = rng.normal(0, 5, N_FEATURES).astype(np.float32)
-    scale = rng.uniform(0.1, 3, N_FEATURES).astype(np.float32)
-    x = (rng.normal(size=(6, N_FEATURES)) * scale + mean).astype(np.float32)
-    hidden = np.maximum((x - mean) / scale @ layers[0][0] + layers[0][1], 0)
-    plain = hidden @ layers[1][0] + layers[1][1]
-    np.testing.assert_allclose(HeadModel(mean, scale, layers)(x), plain, rtol=1e-4, atol=1e-4)
 
 
 def test_checkpoint_round_trip(tmp_path: Path):

@@ -27,7 +27,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow_types import FlowResult
@@ -79,17 +78,20 @@ def _sample(image: np.ndarray, centres: np.ndarray, side: int) -> np.ndarray:
     off = np.arange(side, dtype=np.float32) - (side - 1) / 2.0
     c = centres.astype(np.float32)
     n = len(c)
-    mx = np.empty((n * side, side), np.float32)
-    my = np.empty((n * side, side), np.float32)
-    np.add(c[:, 0, None, None], off[None, None, :], out=mx.reshape(n, side, side))
-    np.add(c[:, 1, None, None], off[None, :, None], out=my.reshape(n, side, side))
-    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mx = np.broadcast_to(c[:, 0, None, None] + off[None, None, :], (n, side, side))
+    my = np.broadcast_to(c[:, 1, None, None] + off[None, :, None], (n, side, side))
+    out = cv2.remap(
+        image,
+        np.ascontiguousarray(mx).reshape(n * side, side),
+        np.ascontiguousarray(my).reshape(n * side, side),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
     return out.reshape(n, side, side).astype(np.float32)
 
 
 def _box(values: np.ndarray) -> np.ndarray:
-    """Sums of every PATCH x PATCH box of (n, S, S) -> (n, 2R+1, 2R+1) (separable sums; not
-    OpenCV's box filter, whose worker threads spin between these small calls)."""
+    """Sums of every PATCH x PATCH box of (n, S, S) -> (n, 2R+1, 2R+1) (separable sums)."""
     k = 2 * RADIUS + 1
     rows = values[:, :, 0:k].copy()
     for i in range(1, PATCH):
@@ -102,17 +104,18 @@ def _box(values: np.ndarray) -> np.ndarray:
 
 def _ncc(host: np.ndarray, window: np.ndarray) -> np.ndarray:
     """NCC (n, 2R+1, 2R+1) of host patches (n, P, P) at every offset of windows (n, S, S)."""
-    n = len(host)
     hc = host - host.mean(axis=(1, 2), keepdims=True)
     hn = np.sqrt((hc * hc).sum(axis=(1, 2))) + _EPS
     k = 2 * RADIUS + 1
-    # every offset's P x P block of the window as a row: one batched product with the host;
-    # sum((w - mean) * hc) = sum(w * hc) since hc has zero mean
-    blocks = np.ascontiguousarray(sliding_window_view(window, (PATCH, PATCH), axis=(1, 2)))
-    dot = np.matmul(blocks.reshape(n, k * k, PATCH * PATCH), hc.reshape(n, PATCH * PATCH, 1))
+    dot = np.empty((len(host), k, k), np.float32)
+    for dy in range(k):  # sum((w - mean) * hc) = sum(w * hc) since hc has zero mean
+        for dx in range(k):
+            dot[:, dy, dx] = np.einsum(
+                "nij,nij->n", window[:, dy : dy + PATCH, dx : dx + PATCH], hc
+            )
     s1, s2 = _box(window), _box(window * window)
     var = np.maximum(s2 - s1 * s1 / (PATCH * PATCH), 0.0)
-    return dot.reshape(n, k, k) / (hn[:, None, None] * (np.sqrt(var) + _EPS))
+    return dot / (hn[:, None, None] * (np.sqrt(var) + _EPS))
 
 
 def _surface(ncc: np.ndarray) -> list[np.ndarray]:
@@ -222,25 +225,13 @@ class HeadModel:
     scale: np.ndarray
     layers: list[tuple[np.ndarray, np.ndarray]]
     meta: dict = field(default_factory=dict)
-    _folded: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list, repr=False)
-
-    def _inference_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The layers with the standardization folded into the first one (computed once)."""
-        if not self._folded:
-            w0, b0 = (a.astype(np.float64) for a in self.layers[0])
-            inv = 1.0 / self.scale.astype(np.float64)
-            first = (w0 * inv[:, None], b0 - (self.mean * inv) @ w0)
-            for wt, b in [first, *self.layers[1:]]:
-                self._folded.append((np.ascontiguousarray(wt, np.float32), b.astype(np.float32)))
-        return self._folded
 
     def __call__(self, feats: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(feats, dtype=np.float32)
-        layers = self._inference_layers()
-        for i, (wt, b) in enumerate(layers):
+        x = np.ascontiguousarray((feats - self.mean) / self.scale, dtype=np.float32)
+        for i, (wt, b) in enumerate(self.layers):
             # OpenCV's gemm: numpy's threaded BLAS stalls on small products on a busy machine
             x = cv2.gemm(x, wt, 1.0, None, 0.0) + b
-            if i < len(layers) - 1:
+            if i < len(self.layers) - 1:
                 np.maximum(x, 0.0, out=x)
         return x
 
