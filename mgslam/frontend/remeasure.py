@@ -96,7 +96,7 @@ def select(
     edges.backend.prefetch()
     pixels, front = _reproject_all(edges, sets)
     old = np.concatenate([e.guesses for e in sets])
-    inside = front & _inside(pixels, images[sets[0].target].shape)  # one image size
+    inside = front & edges.projector.inside(pixels)
     start = np.where(inside[:, None], pixels, old)
     moved = np.linalg.norm(start - old, axis=1)
     chosen, ranked = [], []
@@ -176,9 +176,3 @@ def _replace(
     pair = edges.pair_edges(fresh.patches, fresh.targets, fresh.weights)
     edges.backend.remeasure(edge_set.name, pair)
     return int(new.sum())
-
-
-def _inside(pixels: np.ndarray, shape: tuple[int, ...], margin: float = 4.0) -> np.ndarray:
-    h, w = shape[:2]
-    x, y = pixels[:, 0], pixels[:, 1]
-    return (x >= margin) & (x <= w - 1 - margin) & (y >= margin) & (y <= h - 1 - margin)
