@@ -41,8 +41,28 @@ def _record(sequence: str, system: str, trial: int, **figures) -> dict:
 
 def test_table_has_one_row_per_sequence_and_system() -> None:
     records = [
-        _record("room", "ours", 0, ate=0.02, time_s=10.0, fps=5.0, stages_ms={"flow": 30.0}),
-        _record("room", "ours", 1, ate=0.04, time_s=12.0, fps=4.0, stages_ms={"flow": 50.0}),
+        _record(
+            "room",
+            "ours",
+            0,
+            ate=0.02,
+            time_s=10.0,
+            fps=5.0,
+            stages_ms={"flow": 30.0},
+            correction_median_s=0.5,
+            correction_max_s=0.9,
+        ),
+        _record(
+            "room",
+            "ours",
+            1,
+            ate=0.04,
+            time_s=12.0,
+            fps=4.0,
+            stages_ms={"flow": 50.0},
+            correction_median_s=0.7,
+            correction_max_s=1.3,
+        ),
         _record("room", "ours", 2, ate=None, error="boom"),
         _record("room", "ours-noloop", 0, ate=0.05, time_s=9.0, fps=6.0, backend_ms=12.0),
         _record("room", "orb-vo", 0, ate=0.06, time_s=2.0, registered=58, frames=60, fps=30.0),
@@ -59,7 +79,8 @@ def test_table_has_one_row_per_sequence_and_system() -> None:
     ours, orb, colmap, hall = rows
     assert ours["ate"] == pytest.approx(0.03) and ours["ate_noloop"] == 0.05
     assert ours["failed"] == 1 and ours["stages_ms"] == {"flow": 40.0}
-    assert orb["ate_ratio"] == pytest.approx(0.5) and orb["time_ratio"] == pytest.approx(5.5)
+    # odometry against ours without loop closure, COLMAP (global) against ours with it
+    assert orb["ate_ratio"] == pytest.approx(0.05 / 0.06) and orb["time_ratio"] == 4.5
     assert colmap["ate_ratio"] == pytest.approx(3.0) and "ate_ratio" not in hall
     table = format_table(rows).splitlines()
     assert len(table) == 2 + 4 and table[0].startswith("| sequence | system |")
@@ -67,7 +88,8 @@ def test_table_has_one_row_per_sequence_and_system() -> None:
     assert cells[:4] == ["room", "ours (1 failed)", "0.0300", "0.0500"]
     assert cells[4] == "-"  # no PSNR: mapping figures absent
     assert cells[6:9] == ["4.50", "6.00", "-"]  # FPS with and without loop closure
-    assert cells[10] == "flow 40"
+    assert cells[9] == "0.60 / 1.10"  # loop correction: median / max, medians over trials
+    assert cells[11] == "flow 40"
     orb_cells = [c.strip() for c in table[3].strip("|").split("|")]
     assert orb_cells[2:4] == ["-", "0.0600"] and orb_cells[6:8] == ["-", "30.00"]
     hall_cells = [c.strip() for c in table[5].strip("|").split("|")]

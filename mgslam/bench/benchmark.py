@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -232,6 +233,12 @@ def _run_ours(spec: TrialSpec) -> dict[str, Any]:
     mapping = s.get("mapping") if isinstance(s.get("mapping"), dict) else {}
     psnr = mapping.get("keyframe_psnr", mapping.get("psnr")) if mapping else None
     loops = s.get("loops")
+    per_keyframe = {  # correction_s is that of all the keyframe's loops together
+        loop["frames"][0]: float(loop["correction_s"])
+        for loop in (loops if isinstance(loops, list) else [])
+        if isinstance(loop, dict) and loop.get("correction_s") is not None
+    }
+    corrections = sorted(per_keyframe.values())
     return {
         "ate": (s.get("ate") or {}).get("ate.rmse"),
         "psnr": psnr,
@@ -243,6 +250,8 @@ def _run_ours(spec: TrialSpec) -> dict[str, Any]:
         "backend_ms": (s.get("backend_update_ms") or {}).get("median"),
         "peak_memory_mb": s.get("peak_memory_mb"),
         "loops": len(loops) if isinstance(loops, list) else loops,
+        "correction_median_s": statistics.median(corrections) if corrections else None,
+        "correction_max_s": corrections[-1] if corrections else None,
         "keyframes": [float(t) for t in result.keyframes.timestamps],
     }
 

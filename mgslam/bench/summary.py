@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 
 SYSTEMS = ("ours", "ours-noloop", "orb-vo", "colmap")
+# peers without loop closure, compared with ours without it (the others with ours with it)
+ODOMETRY = ("orb-vo",)
 
 
 def _median(values: Iterable[Any]) -> float | None:
@@ -19,8 +21,10 @@ def _median(values: Iterable[Any]) -> float | None:
 def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (sequence, system): medians over the trials, our ATE/time over theirs.
 
-    ``ours`` gives the loop-closure ATE, PSNR, speed and memory; ``ours-noloop`` its ATE and
-    speed without loop closure (shown on the ``ours`` row). Missing figures are None.
+    ``ours`` gives the loop-closure ATE, PSNR, speed, loop corrections and memory;
+    ``ours-noloop`` its ATE and speed without loop closure (shown on the ``ours`` row). A peer's
+    ATE ratio compares like with like: odometry (``ODOMETRY``) against ours without loop
+    closure, the rest against ours with it. Missing figures are None.
     """
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in records:
@@ -50,6 +54,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "images": _median(t.get("images") for t in good),
                 "peak_memory_mb": _median(t.get("peak_memory_mb") for t in good),
                 "loops": _median(t.get("loops") for t in good),
+                "correction_median_s": _median(t.get("correction_median_s") for t in good),
+                "correction_max_s": _median(t.get("correction_max_s") for t in good),
                 "stages_ms": {
                     k: _median((t.get("stages_ms") or {}).get(k) for t in good) for k in stage_names
                 },
@@ -64,8 +70,9 @@ def summarize(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 continue
             row = med[system]
             if ours is not None and system not in ("ours", "ours-noloop"):
-                row["ate_ratio"] = _ratio(ours["ate"], row["ate"])
-                row["time_ratio"] = _ratio(ours["time_s"], row["time_s"])
+                own = med.get("ours-noloop", ours) if system in ODOMETRY else ours
+                row["ate_ratio"] = _ratio(own["ate"], row["ate"])
+                row["time_ratio"] = _ratio(own["time_s"], row["time_s"])
             rows.append(row)
     return rows
 
@@ -88,12 +95,19 @@ COLUMNS = (
     "FPS loop",
     "FPS no loop",
     "iSAM2 update [ms]",
+    "loop correction [s]",
     "time [s]",
     "ms/frame by stage",
     "peak mem [MiB]",
     "ATE ours/this",
     "time ours/this",
 )
+
+
+def _correction(row: dict[str, Any]) -> str:
+    """'median / max' of a keyframe's whole loop correction, '-' without loops."""
+    median, worst = row.get("correction_median_s"), row.get("correction_max_s")
+    return "-" if median is None else f"{median:.2f} / {worst:.2f}"
 
 
 def format_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -127,6 +141,7 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
             _fmt(fps_loop, 2),
             _fmt(fps_noloop, 2),
             _fmt(row.get("update_ms"), 1),
+            _correction(row),
             _fmt(row.get("time_s"), 1),
             stage_text or "-",
             _fmt(row.get("peak_memory_mb"), 0),
