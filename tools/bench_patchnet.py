@@ -3,7 +3,8 @@
     .venv/bin/python tools/bench_patchnet.py [--variant dpvo|small] [--weights FILE]
         [--patches 96] [--window 10] [--size 640x480] [--threads 1]
     .venv/bin/python tools/bench_patchnet.py --slam [--seeds 3] [--synthetic DIR ...]
-        [--real ../shared/data/real] [--flows lk,learned] [-- extra mgslam run options]
+        [--real ../shared/data/real] [--flows lk,learned] [--record FILE]
+        [-- extra mgslam run options]
 
 ``--slam`` compares flows end to end instead: per sequence (the held-out synthetic sequences,
 rendered from rooms and seeds never used in training, and every real sequence) and seed, one
@@ -33,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mgslam.bench.record import make_record, write_record
 from mgslam.errors import MgslamError
 from mgslam.frontend.patchnet.checkpoint import load_checkpoint
 from mgslam.frontend.patchnet.correlation import patch_grid
@@ -104,6 +106,44 @@ def slam_run(path: Path, flow: str, seed: int, work: Path, extra: list[str]) -> 
     }
 
 
+def _ratios(first: list[dict], other: list[dict], key: str) -> list[float]:
+    """Back-to-back ratios other/first of ``key`` (runs of the same seeds, in order)."""
+    return [b[key] / a[key] for a, b in zip(first, other, strict=True) if a[key] and b[key]]
+
+
+def comparison_table(
+    rows: dict[str, dict[str, list[dict]]], flows: list[str]
+) -> tuple[list[str], list[list[str]]]:
+    """Columns and cells: per sequence each flow's median ATE [cm] and lost frames/segments
+    summed over seeds, then each other flow's frame rate over the first's (median of the
+    back-to-back ratios, wall and CPU time); a last row with the medians of all pairs."""
+    columns = ["sequence"]
+    columns += [c for f in flows for c in (f"{f} ATE median [cm]", f"{f} lost/segments")]
+    columns += [f"{f}/{flows[0]} {k}" for k in ("fps", "CPU fps") for f in flows[1:]]
+    table: list[list[str]] = []
+    pooled: dict[tuple[str, str], list[float]] = {}
+    for name, by_flow in rows.items():
+        cells = [name]
+        for flow in flows:
+            runs = by_flow[flow]
+            ates = [r["ate"] for r in runs if r["ate"] is not None]
+            ok = len(ates) == len(runs)
+            cells.append(f"{100 * np.median(ates):.2f}" if ok else f"{len(ates)}/{len(runs)} ok")
+            cells.append(f"{sum(r['lost'] for r in runs)}/{sum(r['segments'] for r in runs)}")
+        for key in ("fps", "cpu_fps"):
+            for flow in flows[1:]:
+                ratios = _ratios(by_flow[flows[0]], by_flow[flow], key)
+                pooled.setdefault((key, flow), []).extend(ratios)
+                cells.append(f"{np.median(ratios):.3f}" if ratios else "-")
+        table.append(cells)
+    if len(flows) > 1:
+        last = ["all (median of pairs)"] + ["" for _ in flows for _ in range(2)]
+        last += [f"{np.median(pooled[(k, f)]):.3f}" if pooled.get((k, f)) else "-"
+                 for k in ("fps", "cpu_fps") for f in flows[1:]]  # fmt: skip
+        table.append(last)
+    return columns, table
+
+
 def slam_main(argv: list[str]) -> int:
     """``--slam``: the end-to-end comparison of flows."""
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
@@ -124,6 +164,7 @@ def slam_main(argv: list[str]) -> int:
     p.add_argument("--only", default="", help="run only sequences whose name contains this")
     p.add_argument("--work", type=Path, default=None, help="run folders (default: temporary)")
     p.add_argument("--json", type=Path, default=None, help="write every run's figures here")
+    p.add_argument("--record", type=Path, help="put the table on record in this JSON file")
     args = p.parse_args(argv)
     flows = [f for f in args.flows.split(",") if f]
     seqs = heldout_sequences(args.synthetic)
@@ -140,37 +181,14 @@ def slam_main(argv: list[str]) -> int:
                 print(f"{path.name} seed {seed} {flow}: {r}", file=sys.stderr, flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
-    head = f"{'sequence':<28}" + "".join(f" {f + ' ATE':>13} {f + ' lost/seg':>16}" for f in flows)
-    print(
-        head
-        + "".join(f" {f + '/' + flows[0] + ' fps':>18}" for f in flows[1:])
-        + "".join(f" {f + '/' + flows[0] + ' cpu fps':>22}" for f in flows[1:])
-    )
-    ratios_all: dict[str, dict[str, list[float]]] = {}
-    for name, by_flow in rows.items():
-        line = f"{name:<28}"
-        for flow in flows:
-            runs = by_flow[flow]
-            ates = [r["ate"] for r in runs if r["ate"] is not None]
-            ate = f"{np.median(ates):.4f}" if len(ates) == len(runs) else f"{len(ates)} ok"
-            lost = f"{sum(r['lost'] for r in runs)}/{sum(r['segments'] for r in runs)}"
-            line += f" {ate:>13} {lost:>16}"
-        for key, width in (("fps", 18), ("cpu_fps", 22)):
-            for flow in flows[1:]:
-                ratios = [
-                    b[key] / a[key]
-                    for a, b in zip(by_flow[flows[0]], by_flow[flow], strict=True)
-                    if a[key] and b[key]
-                ]
-                ratios_all.setdefault(key, {}).setdefault(flow, []).extend(ratios)
-                line += f" {np.median(ratios) if ratios else float('nan'):>{width}.3f}"
-        print(line)
-    for key, by_flow_ratios in ratios_all.items():
-        for flow, ratios in by_flow_ratios.items():
-            print(
-                f"{flow}/{flows[0]} {key}, median of all {len(ratios)} back-to-back pairs: "
-                f"{np.median(ratios):.3f}"
-            )
+    columns, table = comparison_table(rows, flows)
+    print(" | ".join(columns))
+    for row in table:
+        print(" | ".join(row))
+    if args.record:
+        command = " ".join(["tools/bench_patchnet.py", *sys.argv[1:]])
+        record = make_record("table", command, ROOT, columns=columns, rows=table)
+        print(f"wrote {write_record(args.record, record)}")
     return 0
 
 
