@@ -38,6 +38,8 @@ flow:
 backend:
   kind: isam2               # isam2 | batch
   huber: 1.5                # px at 640 px width, scaled with it (1024: 2.4); 0 disables the robust loss
+                            # (unscaled 1.5 px on KITTI at 1024 px: kitti_clip2 36 cm, kitti_clip1 5.4 cm
+                            # against 25 and 3.5 cm, medians of seeds 0-3, --no-map --no-loop)
   relinearize_threshold: 0.05         # pose change (rad, map units) that relinearizes a batch
   depth_relinearize_threshold: 0.05   # the same for inverse depths
   loop_relinearize_threshold: 0.2     # relative-pose change that does so after a loop closure
