@@ -1,4 +1,4 @@
-"""Benchmark: our system and its peers (ORB VO, COLMAP) on synthetic sequences, one table.
+"""Benchmark: our system and its peers (ORB VO, DSO, COLMAP) on synthetic sequences, one table.
 
     .venv/bin/python tools/benchmark.py [--quick] [--trials N] [--jobs N] [--frames N]
         [--size WxH] [--sequences a,b] [--systems a,b] [--cache DIR] [--ray ADDRESS]
@@ -6,8 +6,9 @@
 
 Sequences (rendered once into --cache): loop-room (the 400-frame loop), tum-fr1-xyz and
 euroc-v1_01 (their ground-truth motion in the synthetic room), long-loop (three laps).
-Systems: ours (loop closure and mapping on), ours-noloop (both off), orb-vo, colmap (on our
-keyframes). Each figure is the median over the trials; every trial runs in its own process.
+Systems: ours (loop closure and mapping on), ours-noloop (both off), orb-vo, dso (its binary,
+built by tools/peers/build_dso.sh; left out of the default list where it is missing), colmap (on
+our keyframes). Each figure is the median over the trials; every trial runs in its own process.
 The result goes on record as JSON under docs/results/ (machine, commit, command, summary rows,
 trials; see mgslam/bench/record.py), which tools/readme_tables.py turns into README tables.
 """
@@ -30,6 +31,7 @@ from mgslam.bench.benchmark import (
     run_benchmark,
     spec_dict,
 )
+from mgslam.bench.dso import dso_binary
 from mgslam.bench.record import make_record, write_record
 from mgslam.bench.summary import SYSTEMS, format_table, records_json, summarize
 from mgslam.config import parse_override
@@ -126,6 +128,12 @@ def config_from(args: argparse.Namespace) -> BenchConfig:
     systems = SYSTEMS
     if args.systems:
         systems = tuple(s.strip() for s in args.systems.split(",") if s.strip())
+    else:
+        try:
+            dso_binary()
+        except MgslamError as exc:
+            systems = tuple(s for s in SYSTEMS if s != "dso")
+            print(f"benchmark: dso left out: {exc}", file=sys.stderr)
     width, height = args.size or ((320, 240) if args.quick else (640, 480))
     frames = args.frames if args.frames is not None else (60 if args.quick else 0)
     if frames < 0 or frames == 1:

@@ -1,11 +1,12 @@
 """The benchmark harness: synthetic sequences, trials of our system and the peers, one table.
 
 A trial is one system (``ours``: loop closure and mapping on; ``ours-noloop``: both off;
-``orb-vo``; ``colmap``) on one sequence with one seed. Every trial runs in a fresh process (a
-process pool with one task per worker, or a Ray task on a fresh worker) so the peak memory is
-that trial's. Each figure in the table is the median over the trials. COLMAP runs on the
-keyframes our system chose in the trial with the same index (every ``colmap_stride``-th frame
-where ours did not run), so the two are compared on the same images.
+``orb-vo``; ``dso``, see ``mgslam.bench.dso``; ``colmap``) on one sequence with one seed. Every
+trial runs in a fresh process (a process pool with one task per worker, or a Ray task on a fresh
+worker) so the peak memory is that trial's (DSO's: that of its own process). Each figure in the
+table is the median over the trials. COLMAP runs on the keyframes our system chose in the trial
+with the same index (every ``colmap_stride``-th frame where ours did not run), so the two are
+compared on the same images.
 """
 
 from __future__ import annotations
@@ -301,6 +302,10 @@ def run_trial(spec: TrialSpec) -> dict[str, Any]:
             record.update(_run_ours(spec))
         elif spec.system in ("orb-vo", "colmap"):
             record.update(_run_peer(spec))
+        elif spec.system == "dso":
+            from mgslam.bench.dso import dso_trial
+
+            record.update(dso_trial(*_frames(spec)))
         else:
             raise MgslamError(f"unknown system {spec.system!r} (known: {', '.join(SYSTEMS)})")
     except MgslamError as exc:

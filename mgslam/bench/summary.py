@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-SYSTEMS = ("ours", "ours-noloop", "orb-vo", "colmap")
+SYSTEMS = ("ours", "ours-noloop", "orb-vo", "dso", "colmap")
 # peers without loop closure, compared with ours without it (the others with ours with it)
-ODOMETRY = ("orb-vo",)
+ODOMETRY = ("orb-vo", "dso")
 
 
 def _median(values: Iterable[Any]) -> float | None:
