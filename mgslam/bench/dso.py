@@ -6,7 +6,8 @@ rectifies nothing; its radial-tangential model lacks k3, so distortion is remove
 DSO builds an image pyramid by halving while both sides are even, and needs at least three
 levels: frames are cropped (centred, the principal point shifted) to sides that are multiples of
 ``DSO_MULTIPLE``, which leaves the pinhole model exact. It runs headless with ``preset=0 mode=1``
-(no photometric calibration here), and its ``result.txt`` (``timestamp tx ty tz qx qy qz qw``,
+(no photometric calibration here) and ``logallposes=1`` (a patch of ours: every tracked frame,
+not only the marginalized keyframes), and its ``result.txt`` (``timestamp tx ty tz qx qy qz qw``,
 camera-to-world) is matched to our frames by timestamp. DSO is odometry (no loop closure) and
 non-deterministic (its threads): compare several trials. Build it with tools/peers/build_dso.sh.
 """
@@ -49,7 +50,9 @@ __all__ = [
 BINARY_ENV = "MGSLAM_DSO"  # path of dso_dataset, where not in the default place
 DEFAULT_BINARY = Path("~/.cache/mgslam/peers/bin/dso_dataset")
 DSO_MULTIPLE = 8  # sides cropped to multiples of this: 3 halvings, 4 pyramid levels
-DSO_OPTIONS = ("preset=0", "mode=1", "nogui=1", "quiet=1", "nolog=1")
+# logallposes=1 (tools/peers/dso-log-all-frames.patch): every tracked frame in result.txt, where
+# DSO alone writes only the keyframes it has marginalized (not the last active window)
+DSO_OPTIONS = ("preset=0", "mode=1", "nogui=1", "quiet=1", "nolog=1", "logallposes=1")
 MATCH_TOLERANCE = 1e-3  # s: a result timestamp names the frame within this
 LOG_TAIL = 20  # lines of DSO's output kept with a failure
 
@@ -197,6 +200,7 @@ def _log_stats(text: str) -> dict[str, Any]:
     stats: dict[str, Any] = {
         "resets": text.count("RESETTING!"),
         "lost": "LOST!!" in text,
+        "all_frames": "LOGGING ALL FRAME POSES!" in text,  # else keyframes only
     }
     multi = re.search(r"([\d.]+)ms per frame \(multi core\)", text)
     if multi:
@@ -243,8 +247,10 @@ def run_dso(
         posed = match_frames(given.timestamps, read_result(result_file))
         if len(posed) == 0:
             raise DsoError("DSO posed no frame", tail)
+        last = int(np.argmin(np.abs(given.timestamps - posed.timestamps[-1])))
         stats = {
             "peak_memory_mb": peak,
+            "last_posed": last,  # index of the last frame posed (its track lost after it)
             "size": [given.intrinsics.width, given.intrinsics.height],
             "command": " ".join(command[:1] + list(options)),
             **_log_stats(text),
@@ -273,4 +279,6 @@ def dso_trial(
         "resets": result.stats["resets"],
         "lost": result.stats["lost"],
         "size": result.stats["size"],
+        "all_frames": result.stats["all_frames"],
+        "last_posed": result.stats["last_posed"],
     }

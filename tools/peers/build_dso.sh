@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # build_dso.sh [--dso-src DIR] [--pangolin-src DIR] [--prefix DIR] [--jobs N]
 #
-# Builds DSO (JakobEngel/dso at 7b0c99f, with tools/peers/dso-build-fixes.patch) and Pangolin v0.6
-# (its viewer library, which dso_dataset links) into ~/.cache/mgslam/peers (or --prefix), for
-# mgslam.bench.dso. The Debian packages it needs are installed where missing (apt-get, as root).
-# A source DIR may be a source tree or a git repository (a bare mirror too); without one the
-# public repository is cloned. Ends with one line: "build_dso: OK <binary>" or
-# "build_dso: FAILED <step>: <why> (log: FILE)".
+# Builds DSO (JakobEngel/dso at 7b0c99f) and Pangolin v0.6 (its viewer library, which dso_dataset
+# links) into ~/.cache/mgslam/peers (or --prefix), for mgslam.bench.dso. Two patches from this
+# folder: dso-build-fixes.patch (Boost 1.74 placeholders, OpenCV 4 imread flags, an empty-vector
+# guard in a debug plot) and dso-log-all-frames.patch (option logallposes=1: result.txt holds
+# every tracked frame, not only the marginalized keyframes; the default is unchanged). The Debian
+# packages it needs are installed where missing (apt-get, as root). A source DIR may be a source
+# tree or a git repository (a bare mirror too); without one the public repository is cloned.
+# Ends with one line: "build_dso: OK <binary>" or "build_dso: FAILED <step>: <why> (log: FILE)".
 set -uo pipefail
 
 DSO_COMMIT=7b0c99f
@@ -18,7 +20,7 @@ PACKAGES=(build-essential cmake git libeigen3-dev libopencv-dev libboost-system-
   libwayland-dev libxkbcommon-dev wayland-protocols libegl1-mesa-dev libzip-dev)
 
 here=$(cd "$(dirname "$0")" && pwd)
-patch_file="$here/dso-build-fixes.patch"
+patches=("$here/dso-build-fixes.patch" "$here/dso-log-all-frames.patch")
 prefix="${HOME}/.cache/mgslam/peers"
 dso_src="" pangolin_src="" jobs=2
 while [ $# -gt 0 ]; do
@@ -27,7 +29,7 @@ while [ $# -gt 0 ]; do
     --pangolin-src) pangolin_src=$2; shift 2 ;;
     --prefix) prefix=$2; shift 2 ;;
     --jobs) jobs=$2; shift 2 ;;
-    -h|--help) sed -n '2,9p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
     *) echo "build_dso: FAILED arguments: unknown option $1"; exit 2 ;;
   esac
 done
@@ -80,7 +82,9 @@ run cmake -S "$src/pangolin" -B "$pb" -DCMAKE_BUILD_TYPE=Release \
 run cmake --build "$pb" -- -j"$jobs" || fail pangolin-build "make failed"
 run cmake --install "$pb" || fail pangolin-install "install failed"
 
-run patch -d "$src/dso" -p1 -i "$patch_file" || fail dso-patch "$patch_file does not apply"
+for p in "${patches[@]}"; do
+  run patch -d "$src/dso" -p1 -i "$p" || fail dso-patch "$p does not apply"
+done
 db="$prefix/build/dso"
 run cmake -S "$src/dso" -B "$db" -DCMAKE_BUILD_TYPE=Release \
   -DCMAKE_PREFIX_PATH="$prefix/pangolin" -DPangolin_DIR="$prefix/pangolin/lib/cmake/Pangolin" \

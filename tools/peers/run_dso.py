@@ -89,7 +89,7 @@ def summary_line(r: dict[str, Any]) -> str:
     return (
         f"{r['sequence']} trial {r['trial']}: ATE {ate}, posed {r['registered']}/{r['frames']},"
         f" {r['fps']:.1f} frames/s, {r['peak_memory_mb']:.0f} MiB, resets {r['resets']},"
-        f" lost {r['lost']}"
+        f" lost {r['lost']} (last posed frame {r['last_posed']})"
     )
 
 
