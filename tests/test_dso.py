@@ -177,6 +177,9 @@ def test_failures_carry_the_log_tail(tmp_path):
     empty = _fake_binary(tmp_path, "open('result.txt', 'w')\nprint('LOST!!')\n")
     record = dso_trial(_frames(3), None, binary=empty)
     assert record["error"] == "DSO posed no frame" and "LOST!!" in record["log_tail"]
+    resets = _fake_binary(tmp_path, "open('result.txt', 'w')\nprint('RESETTING!')\n")
+    with pytest.raises(DsoError, match=r"no frame \(1 resets: its initialization failed\)"):
+        run_dso(_frames(3), binary=resets)
     slow = _fake_binary(tmp_path, "import time\ntime.sleep(30)\n")
     with pytest.raises(DsoError, match="timed out"):
         run_dso(_frames(3), binary=slow, timeout_s=0.5)
@@ -184,3 +187,40 @@ def test_failures_carry_the_log_tail(tmp_path):
 
 def test_dso_is_an_odometry_system_of_the_benchmark():
     assert "dso" in SYSTEMS and "dso" in ODOMETRY
+
+
+def test_run_dso_tool_table(monkeypatch, tmp_path):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools" / "peers"))
+    sys.modules.pop("run_dso", None)
+    import run_dso as tool  # tools/peers/run_dso.py
+
+    ran = {"frames": 10, "size": [64, 40], "peak_memory_mb": 300.0, "fps": 9.0, "resets": 0}
+    records = [
+        {
+            **ran,
+            "sequence": "s",
+            "trial": 0,
+            "ate": 0.04,
+            "registered": 8,
+            "lost": True,
+            "last_posed": 8,
+        },
+        {
+            **ran,
+            "sequence": "s",
+            "trial": 1,
+            "ate": None,
+            "registered": 1,
+            "lost": False,
+            "last_posed": 9,
+            "resets": 3,
+        },
+        {"sequence": "s", "trial": 2, "error": "DSO posed no frame", "frames": 10},
+    ]
+    rows = tool.table_rows(records)
+    assert len(rows) == 4 and len(rows[0]) == len(tool.COLUMNS)
+    assert rows[0][3:6] == [4.0, "8/10", 9.0] and rows[0][-1] == "track lost after frame 8"
+    assert "initialization failed 3 times" in rows[1][-1]
+    assert rows[2][-1] == "DSO posed no frame"
+    assert rows[3][2:5] == ["median", 4.0, "4.5/10"] and rows[3][-1] == "1 of 3 failed"
+    assert tool.main(["nowhere", "--binary", str(tmp_path / "none")]) == 1

@@ -246,7 +246,9 @@ def run_dso(
             raise DsoError(f"DSO failed ({why})", tail)
         posed = match_frames(given.timestamps, read_result(result_file))
         if len(posed) == 0:
-            raise DsoError("DSO posed no frame", tail)
+            resets = _log_stats(text)["resets"]
+            why = f" ({resets} resets: its initialization failed)" if resets else ""
+            raise DsoError(f"DSO posed no frame{why}", tail)
         last = int(np.argmin(np.abs(given.timestamps - posed.timestamps[-1])))
         stats = {
             "peak_memory_mb": peak,

@@ -24,6 +24,7 @@ from mgslam.bench.dso import dso_binary, dso_trial
 from mgslam.bench.record import make_record, write_record
 from mgslam.config import load_config
 from mgslam.data.detect import detect_kind, open_sequence, preset_for
+from mgslam.data.folder import image_size
 from mgslam.errors import MgslamError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -37,7 +38,7 @@ COLUMNS = [
     "peak mem [MiB]",
     "resets",
     "lost",
-    "failure",
+    "failure / note",
 ]
 
 
@@ -45,7 +46,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("sequences", nargs="+", type=Path, help="sequence folders")
     p.add_argument("--trials", type=int, default=3)
-    p.add_argument("--size", help="WxH for every sequence (default: its preset's)")
+    p.add_argument("--size", help="WxH or 'native' for every sequence (default: its preset's)")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per DSO run")
     p.add_argument("--binary", help="dso_dataset (default: $MGSLAM_DSO or the build cache)")
     p.add_argument("--work", type=Path, help="keep each trial's inputs, result and log here")
@@ -54,7 +55,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def sequence_size(path: Path, size: str | None) -> tuple[int, int]:
-    """``size`` (WxH) or the width and height of the preset ``mgslam run`` uses for ``path``."""
+    """``size`` (WxH; ``native``: the files' own) or the size of the preset ``mgslam run`` uses."""
+    if size == "native":
+        first = next(iter(open_sequence(path)))
+        if first.path is None:
+            raise MgslamError("the sequence's frames are not files: give --size WxH", path)
+        return image_size(first.path)
     if size:
         try:
             w, h = (int(v) for v in size.lower().split("x"))
@@ -104,6 +110,18 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                 rows.append([seq, size, r["trial"], "-", "-", "-", "-", "-", "-", r["error"]])
                 continue
             ate = None if r.get("ate") is None else round(100 * r["ate"], 2)
+            note = ""
+            if ate is None:
+                note = f"{r['registered']} pose(s): too few to align"
+                if r["resets"]:
+                    note += f"; initialization failed {r['resets']} times (resets)"
+            else:
+                notes = []
+                if r["resets"]:
+                    notes.append(f"{r['resets']} resets (poses before the last one discarded)")
+                if r["lost"]:
+                    notes.append(f"track lost after frame {r['last_posed']}")
+                note = "; ".join(notes)
             rows.append(
                 [
                     seq,
@@ -115,7 +133,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                     round(r["peak_memory_mb"]),
                     r["resets"],
                     "yes" if r["lost"] else "no",
-                    "",
+                    note,
                 ]
             )
         ran = [r for r in mine if not r.get("error")]
