@@ -64,9 +64,9 @@ def _fake_binary(tmp_path: Path, body: str) -> Path:
 
 def test_read_result_parses_dso_lines(tmp_path):
     file = tmp_path / "result.txt"
-    file.write_text(RESULT)
-    traj = read_result(file)
-    assert len(traj) == 2
+    file.write_text(RESULT + "1305031229.8 nan -nan nan nan nan nan -nan\n")
+    traj, dropped = read_result(file)
+    assert len(traj) == 2 and dropped == 1
     np.testing.assert_allclose(traj.timestamps, [1305031229.7123, 1305031229.74418])
     np.testing.assert_allclose(traj.poses[1][:3, 3], [0.0123456789012, 0.5, -1])
     expected = quat_to_rot(np.array([0.0998334166, 0, 0, 0.995004165]))
@@ -77,7 +77,7 @@ def test_read_result_parses_dso_lines(tmp_path):
 def test_read_result_empty_and_missing(tmp_path):
     empty = tmp_path / "result.txt"
     empty.write_text("")
-    assert len(read_result(empty)) == 0
+    assert len(read_result(empty)[0]) == 0
     with pytest.raises(DsoError, match="no result file"):
         read_result(tmp_path / "absent.txt")
     bad = tmp_path / "bad.txt"

@@ -32,7 +32,8 @@ from mgslam.bench.peers import PeerResult, materialize, peer_ate
 from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.errors import MgslamError
-from mgslam.trajectory import Trajectory, read_tum
+from mgslam.geometry import quat_to_rot
+from mgslam.trajectory import Trajectory
 
 __all__ = [
     "DsoError",
@@ -139,14 +140,38 @@ def write_inputs(
     return DsoInput(images, camera, times, stamps, cropped)
 
 
-def read_result(path: str | Path) -> Trajectory:
-    """DSO's ``result.txt`` (TUM layout, camera-to-world); an empty file is no poses."""
+def read_result(path: str | Path) -> tuple[Trajectory, int]:
+    """DSO's ``result.txt`` (TUM layout, camera-to-world) and the count of non-finite poses.
+
+    DSO writes ``nan`` for a frame whose tracking diverged; such rows are dropped (that frame
+    has no pose). An empty file is no poses.
+    """
     path = Path(path)
     if not path.is_file():
         raise DsoError(f"DSO wrote no result file {path}")
-    if not any(line.strip() and not line.startswith("#") for line in path.read_text().splitlines()):
-        return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
-    return read_tum(path)
+    rows, dropped = [], 0
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        parts = line.split()
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise MgslamError(f"not a number in {line[:80]!r}", path, number) from None
+        if len(values) != 8:
+            raise MgslamError(f"expected 8 numbers, found {len(values)}", path, number)
+        if not np.all(np.isfinite(values)) or np.linalg.norm(values[4:]) < 1e-6:
+            dropped += 1
+            continue
+        rows.append(values)
+    table = np.array(rows).reshape(-1, 8)
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    if len(table):
+        poses[:, :3, :3] = quat_to_rot(
+            table[:, 4:8] / np.linalg.norm(table[:, 4:8], axis=1)[:, None]
+        )
+        poses[:, :3, 3] = table[:, 1:4]
+    return Trajectory(table[:, 0], poses), dropped
 
 
 def match_frames(
@@ -244,7 +269,8 @@ def run_dso(
         if status != 0:
             why = f"signal {-status}" if status < 0 else f"exit status {status}"
             raise DsoError(f"DSO failed ({why})", tail)
-        posed = match_frames(given.timestamps, read_result(result_file))
+        estimate, dropped = read_result(result_file)
+        posed = match_frames(given.timestamps, estimate)
         if len(posed) == 0:
             resets = _log_stats(text)["resets"]
             why = f" ({resets} resets: its initialization failed)" if resets else ""
@@ -253,6 +279,7 @@ def run_dso(
         stats = {
             "peak_memory_mb": peak,
             "last_posed": last,  # index of the last frame posed (its track lost after it)
+            "nan_poses": dropped,  # frames DSO wrote as nan (tracking diverged), left out
             "size": [given.intrinsics.width, given.intrinsics.height],
             "command": " ".join(command[:1] + list(options)),
             **_log_stats(text),
@@ -269,8 +296,9 @@ def dso_trial(
     """One benchmark trial of DSO: the record's figures (``error`` and ``log_tail`` on failure)."""
     try:
         result = run_dso(frames, timeout_s=timeout_s, **kwargs)
-    except DsoError as exc:
-        return {"error": str(exc), "log_tail": exc.log_tail, "frames": len(frames)}
+    except MgslamError as exc:  # DsoError, or a result file that does not read
+        tail = exc.log_tail if isinstance(exc, DsoError) else ""
+        return {"error": str(exc), "log_tail": tail, "frames": len(frames)}
     return {
         "ate": None if gt is None else peer_ate(gt, result),
         "fps": result.fps,
@@ -283,4 +311,5 @@ def dso_trial(
         "size": result.stats["size"],
         "all_frames": result.stats["all_frames"],
         "last_posed": result.stats["last_posed"],
+        "nan_poses": result.stats["nan_poses"],
     }

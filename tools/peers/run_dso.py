@@ -119,6 +119,8 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                 notes = []
                 if r["resets"]:
                     notes.append(f"{r['resets']} resets (poses before the last one discarded)")
+                if r.get("nan_poses"):
+                    notes.append(f"{r['nan_poses']} nan pose(s) left out")
                 if r["lost"]:
                     notes.append(f"track lost after frame {r['last_posed']}")
                 note = "; ".join(notes)
