@@ -30,6 +30,7 @@ from mgslam.camera import Intrinsics
 from mgslam.data.frame import Frame
 from mgslam.errors import MgslamError
 from mgslam.geometry import quat_to_rot
+from mgslam.slam import peak_memory_mb
 from mgslam.trajectory import Trajectory
 
 # two lines as DSO's printResult writes them (setprecision 15, camera-to-world)
@@ -163,7 +164,8 @@ def test_run_dso_with_a_stand_in_binary(tmp_path):
     np.testing.assert_allclose(result.trajectory.timestamps, [100.1, 100.2, 100.3, 100.4])
     assert result.stats["resets"] == 1 and not result.stats["lost"]
     assert result.stats["dso_ms_per_frame"] == 2.5
-    assert result.stats["peak_memory_mb"] > 0
+    # the stand-in's own memory, not that of this process it was forked from
+    assert 0 < result.stats["peak_memory_mb"] < peak_memory_mb()
     assert (work / "dso.log").is_file()
     record = dso_trial(frames, gt, binary=_fake_binary(tmp_path, body))
     assert record["registered"] == 4 and record["ate"] == pytest.approx(0.0, abs=1e-9)

@@ -197,27 +197,46 @@ def _tail(text: str, lines: int = LOG_TAIL) -> str:
     return "\n".join(kept[-lines:])
 
 
+def _hwm_mb(pid: int) -> float | None:
+    """The peak resident memory (VmHWM) of process ``pid`` in MiB, None where unreadable."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
 def _run_child(
-    command: list[str], cwd: Path, log: Path, timeout_s: float
-) -> tuple[int | None, float, float]:
-    """Run ``command``: (exit status or None on timeout, wall seconds, child's peak RSS MiB)."""
+    command: list[str], cwd: Path, log: Path, timeout_s: float, poll_s: float = 0.05
+) -> tuple[int | None, float, float | None]:
+    """Run ``command``: (exit status or None on timeout, wall seconds, peak RSS MiB).
+
+    The peak is the child's own: its VmHWM, polled every ``poll_s`` (exec starts it afresh;
+    getrusage of a child would count the memory of this Python process it was forked from).
+    """
+    peak: float | None = None
     with log.open("wb") as out:
         started = time.perf_counter()
         proc = subprocess.Popen(command, cwd=cwd, stdout=out, stderr=subprocess.STDOUT)
         status: int | None = None
         while True:
-            pid, code, usage = os.wait4(proc.pid, os.WNOHANG)
+            hwm = _hwm_mb(proc.pid)
+            if hwm is not None:
+                peak = hwm if peak is None else max(peak, hwm)
+            pid, code, _ = os.wait4(proc.pid, os.WNOHANG)
             if pid:
                 status = os.waitstatus_to_exitcode(code)
                 break
             if time.perf_counter() - started > timeout_s:
                 proc.kill()
-                _, _, usage = os.wait4(proc.pid, 0)
+                os.wait4(proc.pid, 0)
                 break
-            time.sleep(0.05)
+            time.sleep(poll_s)
         seconds = time.perf_counter() - started
         proc.returncode = status if status is not None else -9  # reaped: keep Popen quiet
-    return status, seconds, usage.ru_maxrss / 1024.0
+    return status, seconds, peak
 
 
 def _log_stats(text: str) -> dict[str, Any]:
@@ -245,7 +264,8 @@ def run_dso(
     """Run ``dso_dataset`` on ``frames``; its poses matched to our frames' timestamps.
 
     ``seconds`` is the wall time of the DSO process (start to exit, reading the images
-    included); ``stats`` holds its peak memory (``peak_memory_mb``, the child's own), resets,
+    included); ``stats`` holds its peak memory (``peak_memory_mb``: the DSO process's own
+    VmHWM, polled), resets,
     whether it reported losing track, and the crop. Raises ``DsoError`` (with the log's tail)
     where it crashes, times out or poses nothing. ``work_dir`` (a temporary folder when None,
     removed afterwards) keeps the inputs, ``result.txt`` and ``dso.log``.

@@ -88,13 +88,22 @@ def run_sequence(path: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
     return records
 
 
+def _median(values: Any) -> float | None:
+    numbers = [v for v in values if v is not None]
+    return statistics.median(numbers) if numbers else None
+
+
+def _mib(value: float | None) -> int | str:
+    return "-" if value is None else round(value)
+
+
 def summary_line(r: dict[str, Any]) -> str:
     if r.get("error"):
         return f"{r['sequence']} trial {r['trial']}: FAILED {r['error']}"
     ate = "-" if r.get("ate") is None else f"{100 * r['ate']:.2f} cm"
     return (
         f"{r['sequence']} trial {r['trial']}: ATE {ate}, posed {r['registered']}/{r['frames']},"
-        f" {r['fps']:.1f} frames/s, {r['peak_memory_mb']:.0f} MiB, resets {r['resets']},"
+        f" {r['fps']:.1f} frames/s, {_mib(r['peak_memory_mb'])} MiB, resets {r['resets']},"
         f" lost {r['lost']} (last posed frame {r['last_posed']})"
     )
 
@@ -132,7 +141,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                     ate,
                     f"{r['registered']}/{r['frames']}",
                     round(r["fps"], 1),
-                    round(r["peak_memory_mb"]),
+                    _mib(r["peak_memory_mb"]),
                     r["resets"],
                     "yes" if r["lost"] else "no",
                     note,
@@ -149,7 +158,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                 round(statistics.median(ates), 2) if ates else None,
                 f"{statistics.median(posed):g}/{mine[0]['frames']}" if posed else "-",
                 round(statistics.median(r["fps"] for r in ran), 1) if ran else None,
-                round(statistics.median(r["peak_memory_mb"] for r in ran)) if ran else None,
+                _mib(_median(r["peak_memory_mb"] for r in ran)),
                 "",
                 "",
                 f"{len(mine) - len(ran)} of {len(mine)} failed" if len(ran) < len(mine) else "",
