@@ -221,8 +221,8 @@ def test_run_dso_tool_table(monkeypatch, tmp_path):
     ]
     rows = tool.table_rows(records)
     assert len(rows) == 4 and len(rows[0]) == len(tool.COLUMNS)
-    assert rows[0][3:6] == [4.0, "8/10", 9.0] and rows[0][-1] == "track lost after frame 8"
+    assert rows[0][3:7] == [4.0, None, "8/10", 9.0] and rows[0][-1] == "track lost after frame 8"
     assert "initialization failed 3 times" in rows[1][-1]
     assert rows[2][-1] == "DSO posed no frame"
-    assert rows[3][2:5] == ["median", 4.0, "4.5/10"] and rows[3][-1] == "1 of 3 failed"
+    assert rows[3][2:6] == ["median", 4.0, None, "4.5/10"] and rows[3][-1] == "1 of 3 failed"
     assert tool.main(["nowhere", "--binary", str(tmp_path / "none")]) == 1

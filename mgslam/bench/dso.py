@@ -319,9 +319,13 @@ def dso_trial(
     except MgslamError as exc:  # DsoError, or a result file that does not read
         tail = exc.log_tail if isinstance(exc, DsoError) else ""
         return {"error": str(exc), "log_tail": tail, "frames": len(frames)}
+    # DSO stops where it loses track: its rate is over the frames it processed
+    processed = result.stats["last_posed"] + 1 if result.stats["lost"] else len(frames)
     return {
         "ate": None if gt is None else peer_ate(gt, result),
-        "fps": result.fps,
+        "fps": processed / result.seconds if result.seconds > 0 else None,
+        "processed": processed,
+        "posed_timestamps": [float(t) for t in result.trajectory.timestamps],
         "time_s": result.seconds,
         "frames": len(frames),
         "registered": result.registered,

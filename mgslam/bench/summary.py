@@ -154,5 +154,5 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def records_json(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Records without tracebacks and keyframe lists (for a compact JSON dump)."""
-    drop = ("traceback", "keyframes")
+    drop = ("traceback", "keyframes", "posed_timestamps")
     return [{k: v for k, v in r.items() if k not in drop} for r in records]

@@ -3,9 +3,11 @@
 Each sequence is read at the size of the preset ``mgslam run`` picks for it (TUM 640x480, KITTI
 fitted into 1024x480) or ``--size``; DSO gets those frames undistorted, cropped to multiples of 8
 (see mgslam/bench/dso.py). Per trial: ATE (Sim(3), on the frames DSO posed), frames posed / all,
-frames per second (DSO's process, start to exit), its peak memory, resets and track loss; a
-failure is a row with its cause (and the end of DSO's log printed). Build DSO first
-(tools/peers/build_dso.sh).
+frames per second (frames processed over DSO's process time, start to exit; DSO stops where it
+loses track), its peak memory, resets and track loss; a failure is a row with its cause (and the
+end of DSO's log printed). With ``--ours DIR`` (our runs of each sequence in DIR/SEQUENCE-seed*/,
+as ``mgslam run --out`` writes them), each trial also gets our ATE on the same frames DSO posed
+(median over those runs). Build DSO first (tools/peers/build_dso.sh).
 
     .venv/bin/python tools/peers/run_dso.py ../shared/data/real/kitti_clip1 --trials 3
     .venv/bin/python tools/peers/run_dso.py ../shared/data/real/* --trials 3 \\
@@ -20,12 +22,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mgslam.bench.dso import dso_binary, dso_trial
+import numpy as np
+
+from mgslam.bench.dso import dso_binary, dso_trial, match_frames
 from mgslam.bench.record import make_record, write_record
 from mgslam.config import load_config
 from mgslam.data.detect import detect_kind, open_sequence, preset_for
 from mgslam.data.folder import image_size
 from mgslam.errors import MgslamError
+from mgslam.eval.metrics import ate
+from mgslam.trajectory import Trajectory, read_tum
 
 ROOT = Path(__file__).resolve().parents[2]
 COLUMNS = [
@@ -33,6 +39,7 @@ COLUMNS = [
     "size",
     "trial",
     "ATE [cm]",
+    "ours, same frames [cm]",
     "posed",
     "frames/s",
     "peak mem [MiB]",
@@ -50,6 +57,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per DSO run")
     p.add_argument("--binary", help="dso_dataset (default: $MGSLAM_DSO or the build cache)")
     p.add_argument("--work", type=Path, help="keep each trial's inputs, result and log here")
+    p.add_argument("--ours", type=Path, help="our runs: DIR/SEQUENCE-seed*/trajectory.tum")
     p.add_argument("--record", type=Path, help="write the table as a record (docs/results/)")
     return p.parse_args(argv)
 
@@ -81,6 +89,8 @@ def run_sequence(path: Path, args: argparse.Namespace) -> list[dict[str, Any]]:
         work = args.work / f"{path.name}-{trial}" if args.work else None
         record = dso_trial(frames, gt, args.timeout, binary=args.binary, work_dir=work)
         record.update(sequence=path.name, trial=trial)
+        if args.ours and gt is not None and record.get("posed_timestamps"):
+            record["ours_ate"] = ours_on_frames(args.ours, path.name, gt, record)
         records.append(record)
         print(summary_line(record), flush=True)
         if record.get("error") and record.get("log_tail"):
@@ -93,8 +103,25 @@ def _median(values: Any) -> float | None:
     return statistics.median(numbers) if numbers else None
 
 
+def _cm(value: float | None) -> float | None:
+    return None if value is None else round(100 * value, 2)
+
+
 def _mib(value: float | None) -> int | str:
     return "-" if value is None else round(value)
+
+
+def ours_on_frames(
+    folder: Path, sequence: str, gt: Trajectory, record: dict[str, Any]
+) -> float | None:
+    """Median ATE (m) of our runs of ``sequence`` in ``folder`` on the frames DSO posed."""
+    stamps = np.array(record["posed_timestamps"])
+    values = []
+    for run in sorted(folder.glob(f"{sequence}-seed*")):
+        ours = match_frames(stamps, read_tum(run / "trajectory.tum"))
+        if len(ours) >= 3:
+            values.append(float(ate(gt, ours, "sim3", 0.02).rmse))
+    return statistics.median(values) if values else None
 
 
 def summary_line(r: dict[str, Any]) -> str:
@@ -116,7 +143,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
         for r in mine:
             size = "x".join(str(v) for v in r.get("size") or []) or "-"
             if r.get("error"):
-                rows.append([seq, size, r["trial"], "-", "-", "-", "-", "-", "-", r["error"]])
+                rows.append([seq, size, r["trial"], "-", "-", "-", "-", "-", "-", "-", r["error"]])
                 continue
             ate = None if r.get("ate") is None else round(100 * r["ate"], 2)
             note = ""
@@ -139,6 +166,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                     size,
                     r["trial"],
                     ate,
+                    _cm(r.get("ours_ate")),
                     f"{r['registered']}/{r['frames']}",
                     round(r["fps"], 1),
                     _mib(r["peak_memory_mb"]),
@@ -156,6 +184,7 @@ def table_rows(records: list[dict[str, Any]]) -> list[list[Any]]:
                 "",
                 "median",
                 round(statistics.median(ates), 2) if ates else None,
+                _cm(_median(r.get("ours_ate") for r in ran)),
                 f"{statistics.median(posed):g}/{mine[0]['frames']}" if posed else "-",
                 round(statistics.median(r["fps"] for r in ran), 1) if ran else None,
                 _mib(_median(r["peak_memory_mb"] for r in ran)),
