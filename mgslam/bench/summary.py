@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-SYSTEMS = ("ours", "ours-noloop", "orb-vo", "colmap")
+SYSTEMS = ("ours", "ours-noloop", "orb-vo", "dso", "colmap")
 # peers without loop closure, compared with ours without it (the others with ours with it)
-ODOMETRY = ("orb-vo",)
+ODOMETRY = ("orb-vo", "dso")
 
 
 def _median(values: Iterable[Any]) -> float | None:
@@ -154,5 +154,5 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 
 def records_json(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Records without tracebacks and keyframe lists (for a compact JSON dump)."""
-    drop = ("traceback", "keyframes")
+    drop = ("traceback", "keyframes", "posed_timestamps")
     return [{k: v for k, v in r.items() if k not in drop} for r in records]
