@@ -23,6 +23,7 @@ frontend:
   min_pnp_inliers: 20       # fewer PnP inliers than this and the frame is lost
   sampler: random           # random | render
   border: 8                 # px margin kept free of patch centres
+  max_edge_rotation: 0.0    # degrees a target camera may be turned from a patch's host for an edge (0: any)
 
 flow:
   kind: lk                  # lk | learned (LK + the shipped head) | dpvo

@@ -101,6 +101,7 @@ class FrontendConfig:
     min_pnp_inliers: int = _f(lo=4)
     sampler: str = _f(choices=("random", "render"))
     border: int = _f(lo=0)
+    max_edge_rotation: float = _f(lo=0)
 
 
 @dataclass(frozen=True)

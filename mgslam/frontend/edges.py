@@ -39,6 +39,9 @@ class WindowEdges:
     images: Mapping[int, np.ndarray]
     timings: dict[str, float]
     huber: float
+    # > 0: no window edge between frames whose cameras turned more than this many degrees apart
+    # (the flow moves each patch rigidly: it cannot follow the patch's perspective change)
+    max_rotation: float = 0.0
     names: dict[str, None] = field(default_factory=dict, init=False)  # window batches, in order
     newest: PatchPositions = field(default_factory=PatchPositions, init=False)
 
@@ -141,7 +144,7 @@ class WindowEdges:
         keep = valid & self.projector.inside(guesses)
         owner = self.graph.host[ids]
         requests = []
-        for h in hosts:
+        for h in self._turned_less(hosts, pose):
             sel = keep & (owner == h)
             if sel.sum() >= MIN_EDGES:
                 requests.append((h, n, ids[sel], guesses[sel]))
@@ -154,13 +157,25 @@ class WindowEdges:
         depth = self.backend.depths(ids)
         requests = []
         for target in targets:
-            if target not in self.images:
+            if target not in self.images or not self._turned_less([n], self.backend.pose(target)):
                 continue
             guesses, valid = self.projector.reproject(ids, depth, self.backend.pose(target))
             keep = valid & self.projector.inside(guesses)
             if keep.sum() >= MIN_EDGES:
                 requests.append((n, target, ids[keep], guesses[keep]))
         return requests
+
+    def _turned_less(self, frames: Iterable[int], pose: np.ndarray) -> list[int]:
+        """``frames`` whose camera turned at most ``max_rotation`` degrees from ``pose``'s."""
+        frames = list(frames)
+        if self.max_rotation <= 0 or not frames:
+            return frames
+        rel = np.einsum(
+            "nji,jk->nik", self.backend.poses(np.asarray(frames))[:, :3, :3], pose[:3, :3]
+        )
+        cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        within = np.degrees(np.arccos(cos)) <= self.max_rotation
+        return [f for f, ok in zip(frames, within, strict=True) if ok]
 
     def repredict(self, n: int, threshold: float = 1.5) -> bool:
         """Re-measure the newest frame's edge sets whose reprojection moved; True if any did."""

@@ -105,7 +105,14 @@ class Tracker:
             config["min_pnp_inliers"],
         )
         self.edges = WindowEdges(
-            self.graph, backend, projector, flow, self.images, self.stats.timings, huber
+            self.graph,
+            backend,
+            projector,
+            flow,
+            self.images,
+            self.stats.timings,
+            huber,
+            config["max_edge_rotation"],
         )
         self.keyframe_policy = KeyframePolicy(
             self.graph,
