@@ -14,8 +14,8 @@ flow:
 # Turns: no window edge between a patch's host and a target camera turned more than 25 degrees
 # from it (the patch flow moves a patch rigidly and cannot follow its perspective change; on
 # kitti_clip2's curve, 2-2.7 degrees a frame, edges otherwise span up to 13 frames, 35 degrees).
-# Median ATE, seeds 0-3, loop closure on (python /work/m22.py WT TAG SEQ 0,1,2,3 --set
-# frontend.max_edge_rotation=X): kitti_clip2 8.79 cm (7.95 9.50 8.07 21.86) against 25.38 cm
+# Median ATE, seeds 0-3, loop closure on (`mgslam run SEQ --no-map --seed S --set
+# frontend.max_edge_rotation=X`): kitti_clip2 8.79 cm (7.95 9.50 8.07 21.86) against 25.38 cm
 # (24.46 26.31 22.87 28.34) without the limit; 18: 41.45, 22: 12.62, 28: 16.09, 32: 19.84 cm.
 # kitti_clip1 (nearly straight) is unchanged at every limit (3.52 cm, the same trajectories).
 # Shortening every patch's life instead (frontend.patch_lifetime 10) gave 11.59 cm on clip2 but
