@@ -86,6 +86,7 @@ mapping:
   final_seconds: 400.0      # final refinement budget in seconds (0: final_iterations steps)
   final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
   final_fine_fraction: 0.25 # ... then this last fraction of the budget at full resolution
+  mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
   seed_stride: 4            # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
@@ -100,3 +101,4 @@ mapping:
 run:
   seed: 0
   threads: 0                # 0: torch/numpy defaults
+  device: auto              # auto | cpu | cuda: mapper, rasterizer and patch network (auto: CUDA if present)

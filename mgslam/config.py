@@ -177,6 +177,7 @@ class MappingConfig:
     final_seconds: float = _f(lo=0)
     final_downscale: int = _f(lo=1)
     final_fine_fraction: float = _f(**FRACTION)
+    mode: str = _f(choices=("paper", "dense"))
     seed_stride: int = _f(lo=0)
     seed_alpha: float = _f(**FRACTION)
     seed_error: float = _f(lo=0)
@@ -189,10 +190,11 @@ class MappingConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """The run's seed and thread count (0: the libraries' defaults)."""
+    """The run's seed, thread count (0: the libraries' defaults) and torch device."""
 
     seed: int = _f(lo=0)
     threads: int = _f(lo=0)
+    device: str = _f(choices=("auto", "cpu", "cuda"))
 
 
 @dataclass(frozen=True)

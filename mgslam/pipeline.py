@@ -15,6 +15,7 @@ from typing import Any
 from mgslam.backend import make_backend
 from mgslam.backend.solvers import GraphBackend
 from mgslam.camera import Intrinsics
+from mgslam.device import resolve_device
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import make_flow
 from mgslam.frontend.sampler import PatchSampler, RandomSampler
@@ -40,17 +41,18 @@ def build_pipeline(
     """The configured backend, tracker, mapper and loop closer; keyframes go to the mapper, the
     closer, then ``listeners``."""
     front, back, seed = config["frontend"], config["backend"], config["run"]["seed"]
+    device = resolve_device(str(config["run"].get("device", "cpu")))
     backend = make_backend(back["kind"], back)
     mapper = None
     if config["mapping"]["enabled"]:
         from mgslam.mapping.mapper import Mapper
 
-        mapper = Mapper(config["mapping"], intrinsics, seed=seed)
+        mapper = Mapper(config["mapping"], intrinsics, seed=seed, device=device)
     tracker = Tracker(
         front,
         intrinsics,
         backend,
-        make_flow(config["flow"]),
+        make_flow(config["flow"], device),
         make_sampler(front["sampler"], front["border"], seed, mapper),
         huber=back["huber"] * intrinsics.pixel_scale,
         depth_prior_rel=back["depth_prior_sigma"],

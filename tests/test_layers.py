@@ -24,6 +24,7 @@ LAYERS: list[tuple[str, ...]] = [
         "mgslam.trajectory",
         "mgslam.config",
         "mgslam.configs",
+        "mgslam.device",
     ),
     ("mgslam.data",),  # readers and file parsers
     ("mgslam.eval",),  # association, alignment, metrics, plots

@@ -101,6 +101,13 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, metavar="N", help="track at most N frames")
     p.add_argument("--stride", type=int, metavar="K", help="use every K-th frame")
     p.add_argument("--seed", type=int, help="random seed (patch sampling)")
+    p.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default=None,
+        help="torch device of the mapper, rasterizer and patch network (run.device): auto "
+        "(CUDA where torch sees one, default), cpu or cuda",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--view",
@@ -134,6 +141,7 @@ def main(args: argparse.Namespace) -> int:
     from mgslam.config import load_config
     from mgslam.data.detect import detect_kind, open_sequence, preset_for
     from mgslam.data.synthetic import default_sequence
+    from mgslam.device import resolve_device
     from mgslam.slam import run_slam
 
     if args.path is None:
@@ -146,6 +154,7 @@ def main(args: argparse.Namespace) -> int:
         preset = preset_for(kind)
     overrides = [_cli_layer(args)]
     config = load_config(preset, args.config, [*args.overrides, *overrides])
+    resolve_device(config["run"]["device"])  # '--device cuda' without CUDA: refused up front
     data = config["data"]
     if path is None:
         path = default_sequence()
@@ -199,7 +208,7 @@ def _cli_layer(args: argparse.Namespace) -> dict:
             for k, v in (("max_frames", args.max_frames), ("stride", args.stride))
             if v is not None
         },
-        "run": {"seed": args.seed} if args.seed is not None else {},
+        "run": {k: v for k, v in (("seed", args.seed), ("device", args.device)) if v is not None},
     }
     return {k: v for k, v in cli.items() if v}
 

@@ -8,6 +8,7 @@ the forward-backward disagreement and the photometric error.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import cv2
 import numpy as np
@@ -106,8 +107,9 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
-def make_flow(config: Mapping) -> PatchFlow:
-    """The patch flow named by ``config['kind']`` (the flow section of the config)."""
+def make_flow(config: Mapping, device: Any = "cpu") -> PatchFlow:
+    """The patch flow named by ``config['kind']`` (the flow section of the config); the patch
+    network runs on the torch ``device``."""
     kind = config["kind"]
     if kind == "lk":
         return LKFlow(
@@ -119,5 +121,5 @@ def make_flow(config: Mapping) -> PatchFlow:
     if kind in ("learned", "dpvo"):
         from mgslam.frontend.patchnet import make_learned_flow
 
-        return make_learned_flow(kind, config)
+        return make_learned_flow(kind, config, device)
     raise MgslamError(f"flow {kind!r} is not available (known: lk, learned, dpvo)")

@@ -60,17 +60,25 @@ def quat_multiply(a: Tensor, b: Tensor) -> Tensor:
 class GaussianMap:
     """N Gaussians with Adam moments; learning rates per parameter group."""
 
-    def __init__(self, lrs: Mapping[str, float], betas: tuple[float, float] = (0.9, 0.999)):
+    def __init__(
+        self,
+        lrs: Mapping[str, float],
+        betas: tuple[float, float] = (0.9, 0.999),
+        device: torch.device | str = "cpu",
+    ):
         self.lrs = dict(lrs)
         self.betas = betas
+        self.device = torch.device(device)
+        dev = self.device
         self.params: dict[str, Tensor] = {
-            "means": torch.zeros(0, 3),
-            "quats": torch.zeros(0, 4),
-            "log_scales": torch.zeros(0, 3),
-            "opacity_logits": torch.zeros(0),
-            "colours": torch.zeros(0, 3),
+            "means": torch.zeros(0, 3, device=dev),
+            "quats": torch.zeros(0, 4, device=dev),
+            "log_scales": torch.zeros(0, 3, device=dev),
+            "opacity_logits": torch.zeros(0, device=dev),
+            "colours": torch.zeros(0, 3, device=dev),
         }
-        self.anchor = torch.zeros(0, dtype=torch.long)  # keyframe that created each Gaussian
+        # the keyframe that created each Gaussian
+        self.anchor = torch.zeros(0, dtype=torch.long, device=dev)
         self._m = {k: torch.zeros_like(v) for k, v in self.params.items()}
         self._v = {k: torch.zeros_like(v) for k, v in self.params.items()}
         self.steps = 0
@@ -92,22 +100,24 @@ class GaussianMap:
         n = len(means)
         if n == 0:
             return
+        dev = self.device
         if quats is None:
             quats = torch.zeros(n, 4)
             quats[:, 0] = 1.0
         logit = float(np.log(opacity / (1.0 - opacity)))
         new = {
-            "means": means.float(),
-            "quats": quats.float(),
-            "log_scales": torch.log(scales.float().clamp_min(1e-8)),
-            "opacity_logits": torch.full((n,), logit),
-            "colours": colours.float().clamp(0, 1),
+            "means": means.to(dev).float(),
+            "quats": quats.to(dev).float(),
+            "log_scales": torch.log(scales.to(dev).float().clamp_min(1e-8)),
+            "opacity_logits": torch.full((n,), logit, device=dev),
+            "colours": colours.to(dev).float().clamp(0, 1),
         }
         for k, v in new.items():
             self.params[k] = torch.cat([self.params[k].detach(), v])
             self._m[k] = torch.cat([self._m[k], torch.zeros_like(v)])
             self._v[k] = torch.cat([self._v[k], torch.zeros_like(v)])
-        self.anchor = torch.cat([self.anchor, torch.full((n,), int(anchor), dtype=torch.long)])
+        made_by = torch.full((n,), int(anchor), dtype=torch.long, device=dev)
+        self.anchor = torch.cat([self.anchor, made_by])
 
     def keep(self, mask: Tensor) -> int:
         """Keep only the Gaussians where ``mask``; returns how many were removed."""
@@ -136,9 +146,10 @@ class GaussianMap:
             sel = self.anchor == kf
             if not bool(sel.any()):
                 continue
-            rot = torch.as_tensor(delta[:3, :3], dtype=torch.float32)
-            t = torch.as_tensor(delta[:3, 3], dtype=torch.float32)
-            q = torch.as_tensor(rotmat_to_quat(delta[:3, :3]), dtype=torch.float32)
+            dev = self.device
+            rot = torch.as_tensor(delta[:3, :3], dtype=torch.float32, device=dev)
+            t = torch.as_tensor(delta[:3, 3], dtype=torch.float32, device=dev)
+            q = torch.as_tensor(rotmat_to_quat(delta[:3, :3]), dtype=torch.float32, device=dev)
             with torch.no_grad():
                 self.params["means"][sel] = self.params["means"][sel] @ rot.T + t
                 self.params["quats"][sel] = quat_multiply(q, self.params["quats"][sel])
@@ -187,6 +198,6 @@ class GaussianMap:
         return MapSnapshot(**a)
 
     def save_ply(self, path: str) -> None:
-        p = {k: v.detach().numpy() for k, v in self.params.items()}
+        p = {k: v.detach().cpu().numpy() for k, v in self.params.items()}
         q = p["quats"] / np.maximum(np.linalg.norm(p["quats"], axis=1, keepdims=True), 1e-12)
         write_ply(path, p["means"], q, p["log_scales"], p["opacity_logits"], p["colours"])

@@ -12,9 +12,11 @@ _C1 = 0.01**2
 _C2 = 0.03**2
 
 
-def _window(size: int, sigma: float, channels: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+def _window(
+    size: int, sigma: float, channels: int, dtype: torch.dtype, device: torch.device | None = None
+) -> tuple[Tensor, Tensor]:
     """The separable Gaussian window: (C, 1, 1, size) and (C, 1, size, 1) kernels."""
-    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x**2) / (2 * sigma**2))
     g = g / g.sum()
     row = g.reshape(1, 1, 1, size).expand(channels, 1, 1, size).contiguous()
@@ -35,9 +37,8 @@ def ssim(a: Tensor, b: Tensor, size: int = 11, sigma: float = 1.5) -> Tensor:
     y = b.permute(2, 0, 1)[None]
     c = x.shape[1]
     # the five local moments in one pass: x, y, x^2, y^2, xy stacked along channels
-    stats = _blur(
-        torch.cat([x, y, x * x, y * y, x * y], dim=1), _window(size, sigma, 5 * c, a.dtype)
-    )
+    window = _window(size, sigma, 5 * c, a.dtype, a.device)
+    stats = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), window)
     mu_x, mu_y, exx, eyy, exy = stats.split(c, dim=1)
     sxx = exx - mu_x**2
     syy = eyy - mu_y**2

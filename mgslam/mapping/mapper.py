@@ -44,19 +44,23 @@ def scaled_intrinsics(intr: Intrinsics, factor: int) -> Intrinsics:
     return intr.resized(intr.width // factor, intr.height // factor)
 
 
-def view_matrix(pose: np.ndarray) -> torch.Tensor:
+def view_matrix(pose: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
     """World-to-camera 4x4 of a camera-to-world pose."""
-    return torch.as_tensor(np.linalg.inv(np.asarray(pose, dtype=np.float64)), dtype=torch.float32)
+    inv = np.linalg.inv(np.asarray(pose, dtype=np.float64))
+    return torch.as_tensor(inv, dtype=torch.float32, device=device)
 
 
 def render_snapshot(
     snap: MapSnapshot, pose: np.ndarray, intr: Intrinsics, background: torch.Tensor | None = None
 ) -> RenderOutput:
-    """Render a map snapshot at camera-to-world ``pose`` (no gradients)."""
+    """Render a map snapshot at camera-to-world ``pose`` (no gradients), on its device."""
+    dev = snap.means.device
+    if background is not None:
+        background = background.to(dev)
     with torch.no_grad():
         return render(
             snap.means, snap.quats, snap.scales, snap.opacities, snap.colours,
-            view_matrix(pose), torch.as_tensor(intr.K, dtype=torch.float32),
+            view_matrix(pose, dev), torch.as_tensor(intr.K, dtype=torch.float32, device=dev),
             intr.width, intr.height, background,
         )  # fmt: skip
 
@@ -108,16 +112,18 @@ class Mapper:
         intrinsics: Intrinsics,
         threaded: bool = True,
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ):
         self.cfg = dict(config)
         self.intr = intrinsics
         self.rng = np.random.default_rng(seed)
-        self.map = GaussianMap({})
+        self.device = torch.device(device)
+        self.map = GaussianMap({}, device=self.device)
         self.views: list[_View] = []
         self.poses: dict[int, np.ndarray] = {}
         self.scene_depth: float | None = None
         self.stats = MapperStats()
-        self.background = torch.zeros(3)
+        self.background = torch.zeros(3, device=self.device)
         self._lock = threading.Lock()
         self._queue: queue.Queue[_Job | None] = queue.Queue()
         self._error: BaseException | None = None
@@ -197,7 +203,7 @@ class Mapper:
     def render_rgb(self, pose: np.ndarray, downscale: int = 1) -> np.ndarray | None:
         """The rendered RGB (H, W, 3) float in [0, 1] as numpy, for the render-guided sampler."""
         out = self.render(pose, downscale)
-        return None if out is None else out.rgb.clamp(0, 1).numpy()
+        return None if out is None else out.rgb.clamp(0, 1).cpu().numpy()
 
     def save(self, path: str) -> None:
         with self._lock:
@@ -256,7 +262,7 @@ class Mapper:
             if factor <= 1
             else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
         )
-        return torch.as_tensor(img, dtype=torch.float32) / 255.0
+        return torch.as_tensor(img, dtype=torch.float32, device=self.device) / 255.0
 
     def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
         factors = {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}
@@ -289,7 +295,7 @@ class Mapper:
     def _grid_seeds(self, job: _Job, view: _View, pose: np.ndarray) -> tuple:
         stride = int(self.cfg["seed_stride"])
         empty = (torch.zeros(0, 3),) * 3
-        if stride <= 0:
+        if stride <= 0 or self.cfg.get("mode", "dense") == "paper":
             return empty
         h, w = self.intr.height, self.intr.width
         wanted = np.ones((h, w), dtype=bool)
@@ -299,7 +305,8 @@ class Mapper:
             intr = scaled_intrinsics(self.intr, f)
             out = render_snapshot(self.snapshot(), pose, intr, self.background)
             err = (out.rgb - view.images[f]).abs().mean(-1)
-            bad = ((out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])).numpy()
+            bad = (out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])
+            bad = bad.cpu().numpy()
             rows = np.minimum(np.arange(h) // f, bad.shape[0] - 1)
             cols = np.minimum(np.arange(w) // f, bad.shape[1] - 1)
             wanted = bad[rows[:, None], cols[None, :]]
@@ -393,7 +400,7 @@ class Mapper:
         """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time; returns the
         number of steps taken."""
         intr = scaled_intrinsics(self.intr, downscale)
-        K = torch.as_tensor(intr.K, dtype=torch.float32)  # noqa: N806
+        K = torch.as_tensor(intr.K, dtype=torch.float32, device=self.device)  # noqa: N806
         c = self.cfg
         unit = self.scene_depth or 1.0
         order: list[int] = []
@@ -410,7 +417,7 @@ class Mapper:
             act = self.map.activated(params)
             out = render(
                 **act,
-                viewmat=view_matrix(self.poses[view.frame]),
+                viewmat=view_matrix(self.poses[view.frame], self.device),
                 K=K,
                 width=intr.width,
                 height=intr.height,
@@ -451,7 +458,7 @@ class Mapper:
         return float(np.mean(values))
 
     def _images_at(self, view: _View, factor: int) -> torch.Tensor:
-        full = (view.images[1].numpy() * 255).round().astype(np.uint8)
+        full = (view.images[1].cpu().numpy() * 255).round().astype(np.uint8)
         return self._resize(full, factor)
 
 

@@ -171,7 +171,7 @@ def _bin(
         total = int(counts_o.sum())
         gauss = torch.repeat_interleave(order, counts_o)
         first = torch.cumsum(counts_o, 0) - counts_o
-        k = torch.arange(total) - torch.repeat_interleave(first, counts_o)
+        k = torch.arange(total, device=order.device) - torch.repeat_interleave(first, counts_o)
         nxg = nx[gauss]
         tx = x0[gauss].long() + k % nxg
         ty = y0[gauss].long() + torch.div(k, nxg, rounding_mode="floor")
@@ -229,9 +229,9 @@ class _Block(NamedTuple):
     t_final: Tensor  # (T, S) transmittance after the tile's last Gaussian
 
 
-def _monomials(ts: int, dtype: torch.dtype) -> Tensor:
+def _monomials(ts: int, dtype: torch.dtype, device: torch.device | None = None) -> Tensor:
     """(S, 6) monomials x^2, xy, y^2, x, y, 1 of a tile's pixels about its centre."""
-    offs = torch.arange(ts * ts)
+    offs = torch.arange(ts * ts, device=device)
     x = (offs % ts).to(dtype) - (ts - 1) / 2
     y = torch.div(offs, ts, rounding_mode="floor").to(dtype) - (ts - 1) / 2
     return torch.stack([x * x, x * y, y * y, x, y, torch.ones_like(x)], dim=1)
@@ -244,7 +244,7 @@ def _block(
     dtype = means2d.dtype
     cnt = bins.count[tiles]
     k = int(cnt[0])
-    slots = torch.arange(k)
+    slots = torch.arange(k, device=cnt.device)
     valid = slots[None, :] < cnt[:, None]
     index = (bins.start[tiles][:, None] + slots[None, :]).clamp_max(max(len(bins.gauss) - 1, 0))
     g = torch.where(valid, bins.gauss[index], torch.zeros_like(index))
@@ -273,7 +273,8 @@ def _block(
         ],
         dim=1,
     )  # (T, 6, K)
-    raw = torch.exp(-torch.matmul(_monomials(ts, dtype), coeffs))  # (T, S, K): o exp(-power)
+    mono = _monomials(ts, dtype, coeffs.device)
+    raw = torch.exp(-torch.matmul(mono, coeffs))  # (T, S, K): o exp(-power)
     kept = raw >= ALPHA_MIN
     live = kept & (raw < ALPHA_MAX)
     alpha = torch.where(kept, raw.clamp_max(ALPHA_MAX), torch.zeros_like(raw))
@@ -364,7 +365,7 @@ class _Composite(torch.autograd.Function):
         d_conics = torch.zeros_like(conics)
         d_opac = torch.zeros_like(opacities)
         d_feat = torch.zeros_like(features)
-        mono_t = _monomials(bins.tile_size, means2d.dtype).T  # (6, S)
+        mono_t = _monomials(bins.tile_size, means2d.dtype, means2d.device).T  # (6, S)
         for i, tiles in enumerate(bins.chunks):
             blk = (
                 blocks[i] if blocks is not None else _block(bins, tiles, means2d, conics, opacities)

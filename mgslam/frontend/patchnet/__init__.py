@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from mgslam.errors import MgslamError
 
@@ -13,7 +14,7 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "patchnet.pt
 __all__ = ["DEFAULT_WEIGHTS", "make_learned_flow"]
 
 
-def make_learned_flow(kind: str, config: Mapping):
+def make_learned_flow(kind: str, config: Mapping, device: Any = "cpu"):
     """The flow ``kind`` 'learned' or 'dpvo'.
 
     'learned' is the LK head (``head.LKHeadFlow``) with the shipped weights named by the config's
@@ -47,4 +48,4 @@ def make_learned_flow(kind: str, config: Mapping):
         raise MgslamError(
             "checkpoint is a smaller patch network, not DPVO's (use --flow learned)", weights
         )
-    return LearnedFlow(net, iterations=int(meta.get("iterations", 1)))
+    return LearnedFlow(net, iterations=int(meta.get("iterations", 1)), device=device)

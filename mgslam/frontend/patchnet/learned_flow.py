@@ -52,8 +52,15 @@ def image_tensor(image: np.ndarray) -> torch.Tensor:
 class LearnedFlow:
     """``PatchFlow`` backed by a ``PatchNet``; ``iterations`` update steps per call."""
 
-    def __init__(self, net: PatchNet, iterations: int = 1, context_frames: int = 3):
-        self.net = net.eval()
+    def __init__(
+        self,
+        net: PatchNet,
+        iterations: int = 1,
+        context_frames: int = 3,
+        device: torch.device | str = "cpu",
+    ):
+        self.device = torch.device(device)
+        self.net = net.to(self.device).eval()
         self.iterations = max(1, int(iterations))
         self.context_frames = max(1, int(context_frames))
         self._frames: dict[int, _FrameFeatures] = {}
@@ -78,7 +85,7 @@ class LearnedFlow:
             and (cached.imap is not None or not need_context)
         ):
             return cached
-        fmap, imap = self.net.encode(image_tensor(image))
+        fmap, imap = self.net.encode(image_tensor(image).to(self.device))
         # channels-last storage: the correlation gathers whole feature vectors
         levels = [
             lvl[0].permute(1, 2, 0).contiguous().permute(2, 0, 1) for lvl in self.net.pyramid(fmap)
@@ -104,7 +111,8 @@ class LearnedFlow:
             if self._frames[host].image is images[host]:
                 return cached
         feats = self._features(host, images[host], need_context=True)
-        centre = torch.tensor([[key[0], key[1]]], dtype=torch.float32) / (_KEY_SCALE * RES)
+        centre = torch.tensor([[key[0], key[1]]], dtype=torch.float32, device=self.device)
+        centre = centre / (_KEY_SCALE * RES)
         gmap, ctx = self.net.patch_features(feats.pyramid[0], feats.imap, centre)
         self._patches[(host, *key)] = (gmap[0], ctx[0])
         return gmap[0], ctx[0]
@@ -160,25 +168,27 @@ class LearnedFlow:
                 gmaps.append(g)
                 ctxs.append(c)
             kk[e] = patch_index[pk]
-        kk_t = torch.from_numpy(kk)
+        dev = self.device
+        kk_t = torch.from_numpy(kk).to(dev)
         gmap = torch.stack(gmaps)[kk_t]
         ctx = torch.stack(ctxs)[kk_t]
         dim = self.net.DIM
         hidden_keys = [(int(hosts[e]), int(targets[e]), *keys[e]) for e in range(n)]
-        net = torch.stack([self._hidden.get(k, torch.zeros(dim)) for k in hidden_keys])
-        ii = torch.from_numpy(hosts)
-        jj = torch.from_numpy(targets)
-        index = torch.tensor([slot[int(t)] for t in targets], dtype=torch.long)
-        centre = torch.from_numpy(guess).float() / RES
-        weight = torch.zeros(n, 2)
+        zero = torch.zeros(dim, device=dev)
+        net = torch.stack([self._hidden.get(k, zero) for k in hidden_keys])
+        ii = torch.from_numpy(hosts).to(dev)
+        jj = torch.from_numpy(targets).to(dev)
+        index = torch.tensor([slot[int(t)] for t in targets], dtype=torch.long, device=dev)
+        centre = torch.from_numpy(guess).float().to(dev) / RES
+        weight = torch.zeros(n, 2, device=dev)
         for _ in range(self.iterations):
             coords = patch_grid(centre, self.net.P)
             net, delta, weight = self.net.step(net, ctx, gmap, pyramid, index, coords, ii, jj, kk_t)
             centre = centre + delta
         for e, k in enumerate(hidden_keys):
             self._hidden[k] = net[e].clone()
-        out = centre.double().numpy() * RES
-        conf = weight.double().mean(dim=1).numpy()
+        out = centre.double().cpu().numpy() * RES
+        conf = weight.double().mean(dim=1).cpu().numpy()
         ok = np.isfinite(out).all(axis=1) & np.isfinite(conf)
         out = np.where(ok[:, None], out, guess)
         conf = np.where(ok, np.clip(conf, 0.0, 1.0), 0.0)

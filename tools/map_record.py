@@ -1,0 +1,117 @@
+"""Mapping on record: run the mapping cases one after the other and tabulate time, ATE and PSNR.
+
+Each case is one ``mgslam run ... --quiet`` process timed from start to exit (the whole run:
+start-up, tracking, the mapper's last window, the final refinement and the map written), then
+``mgslam eval-map RUN --every 3 --no-lpips`` for the non-keyframe PSNR/SSIM. The first case is
+tracking only (``--no-map``): the time the others are held to (whole run <= 2x it + 30 s).
+``--record FILE`` puts the table on record (docs/results/mapping.json, for the README).
+
+    nice -n 5 .venv/bin/python tools/map_record.py --record docs/results/mapping.json
+    .venv/bin/python tools/map_record.py --only paper,dense --frames 60
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from mgslam.bench.record import make_record, write_record
+
+ROOT = Path(__file__).resolve().parents[1]
+MGSLAM = str(ROOT / ".venv" / "bin" / "mgslam")
+RPY = ROOT.parent / "shared" / "data" / "real" / "rgbd_dataset_freiburg1_rpy"
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    path: str  # "" : the built-in loop
+    args: tuple[str, ...]
+    frames: int = 0  # 0: the --frames option
+
+
+CASES = (
+    Case("tracking only", "", ("--no-map",)),
+    Case("dense", "", ("--set", "mapping.mode=dense", "--sampler", "random")),
+    Case("dense, render sampler", "", ("--set", "mapping.mode=dense", "--sampler", "render")),
+    Case("paper", "", ("--set", "mapping.mode=paper", "--sampler", "random")),
+    Case("paper, render sampler", "", ("--set", "mapping.mode=paper", "--sampler", "render")),
+    Case("fr1/rpy first half, dense", str(RPY), ("--set", "mapping.mode=dense"), 180),
+)
+COLUMNS = [
+    "case", "sequence", "frames", "options", "whole run s", "tracking s", "keyframes",
+    "Gaussians", "ATE cm", "non-KF PSNR dB", "non-KF SSIM",
+]  # fmt: skip
+
+
+def run_case(case: Case, work: Path, frames: int, extra: list[str]) -> list[str | int]:
+    """Run one case and its eval-map; the table row (``COLUMNS``)."""
+    out = work / case.name.replace(" ", "_").replace(",", "").replace("/", "_")
+    n = case.frames or frames
+    path = [case.path] if case.path else []
+    command = [MGSLAM, "run", *path, "--max-frames", str(n), "--no-loop", "--quiet",
+               "--overwrite", "--out", str(out), *case.args, *extra]  # fmt: skip
+    start = time.perf_counter()
+    proc = subprocess.run(command, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        raise SystemExit(f"map_record: {case.name}: {lines[-1] if lines else proc.returncode}")
+    summary = json.loads((out / "summary.json").read_text())
+    mapping = summary.get("mapping") or {}
+    psnr = ssim = "-"
+    if mapping:
+        subprocess.run([MGSLAM, "eval-map", str(out), "--every", "3", "--no-lpips", "--json",
+                        str(out / "eval.json")], capture_output=True, check=True)  # fmt: skip
+        group = json.loads((out / "eval.json").read_text())["non_keyframes"]
+        psnr, ssim = f"{group['psnr']:.2f}", f"{group['ssim']:.3f}"
+    ate = (summary.get("ate") or {}).get("ate.rmse")
+    print(f"{case.name}: {wall:.1f} s, PSNR {psnr}, SSIM {ssim}", file=sys.stderr)
+    return [
+        case.name,
+        Path(case.path).name if case.path else "built-in loop",
+        summary["frames"],
+        " ".join(case.args),
+        f"{wall:.1f}",
+        f"{summary['time_s']:.1f}",
+        summary["keyframes"],
+        mapping.get("gaussians", "-"),
+        "-" if ate is None else f"{ate * 100:.2f}",
+        psnr,
+        ssim,
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=150, help="frames of the built-in loop")
+    parser.add_argument("--only", default="", help="comma-separated case names (default: all)")
+    parser.add_argument("--work", type=Path, help="run folders (default: a temporary folder)")
+    parser.add_argument("--record", type=Path, help="put the table on record in this JSON file")
+    parser.add_argument("extra", nargs="*", help="more arguments for mgslam run (after --)")
+    args = parser.parse_args(argv)
+    wanted = {s.strip() for s in args.only.split(",") if s.strip()}
+    cases = [c for c in CASES if not wanted or c.name in wanted]
+    if not cases:
+        print(f"map_record: no case named {sorted(wanted)}", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="mgslam-map-") as tmp:
+        work = args.work or Path(tmp)
+        rows = [run_case(c, work, args.frames, args.extra) for c in cases]
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
+    print("\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows]))
+    if args.record:
+        command = " ".join(["tools/map_record.py", *(argv if argv is not None else sys.argv[1:])])
+        record = make_record("table", command, ROOT, columns=COLUMNS, rows=rows)
+        print(f"wrote {write_record(args.record, record)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
