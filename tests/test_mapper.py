@@ -53,6 +53,7 @@ def _depth(sequence: Path, i: int) -> np.ndarray:
 def _config(**over: object) -> dict:
     cfg = dict(load_config("default", [], [])["mapping"])
     cfg.update(train_downscale=1, iterations=10, final_iterations=15, final_seconds=0.0)
+    cfg.update(mode="dense", seed_stride=4, final_downscale=2, final_fine_fraction=0.25)
     cfg.update(over)
     return cfg
 

@@ -3,8 +3,13 @@
 It runs beside tracking in a worker thread: the tracker's keyframe listener only copies what the
 mapper needs (image, patch centres and inverse depths, the backend's current keyframe poses)
 into a queue, so tracking never waits for training. When the worker falls behind it adds every
-queued keyframe and trains once on the newest window. Poses always come from the backend; a
+queued keyframe and trains once on the newest window; the keyframes still queued when tracking
+ends are only added (the final refinement trains them). Poses always come from the backend; a
 keyframe whose estimate changed (a loop closure) carries its Gaussians along.
+
+``mode`` ``paper`` makes Gaussians from the keyframes' patches only (the paper: no
+densification); ``dense`` adds grid seeds where the map renders badly. Every tensor lives on
+``device`` (``run.device``; the rasterizer takes gsplat's CUDA path for CUDA tensors).
 
 Time on a CPU is the limit (each step renders once), so window training renders at
 1/``train_downscale`` resolution and the final refinement has a budget in seconds: random
@@ -232,21 +237,22 @@ class Mapper:
             stop = jobs[-1] is None
             jobs = [j for j in jobs if j is not None]
             try:
-                if jobs:
-                    self._process(jobs)
+                if jobs:  # the last keyframes: added, trained by the final refinement
+                    self._process(jobs, train=not stop)
             except BaseException as exc:  # reported by submit/finish in the caller's thread
                 self._error = exc
                 return
             if stop:
                 return
 
-    def _process(self, jobs: list[_Job]) -> None:
+    def _process(self, jobs: list[_Job], train: bool = True) -> None:
         t = time.perf_counter()
         self.stats.merged_jobs += len(jobs) - 1
         for job in jobs:
             self._update_poses(job.poses)
             self._add_keyframe(job)
-        self._train_window()
+        if train:
+            self._train_window()
         self.stats.busy_s += time.perf_counter() - t
 
     def _update_poses(self, poses: Mapping[int, np.ndarray]) -> None:

@@ -11,6 +11,7 @@ tracked patches visible there.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 from scipy.interpolate import NearestNDInterpolator
@@ -63,6 +64,35 @@ def patch_gaussians(
     )
 
 
+def locate(tri: Delaunay, query_xy: np.ndarray) -> np.ndarray:
+    """The triangle holding each query (its nearest pixel; -1 outside the hull), by drawing the
+    triangles' indices into an image: scipy's ``find_simplex`` falls back to a brute-force search
+    for every query outside the hull, seconds per keyframe for a grid over the image."""
+    if len(query_xy) == 0:
+        return np.zeros(0, dtype=np.int64)
+    q = np.rint(query_xy).astype(np.int64)
+    lo = q.min(0)
+    size = q.max(0) - lo + 1
+    ids = np.full((int(size[1]), int(size[0])), -1, dtype=np.int32)
+    corners = np.rint(tri.points[tri.simplices] - lo).astype(np.int32)  # (t, 3, 2)
+    for i, triangle in enumerate(corners):
+        cv2.fillConvexPoly(ids, triangle, int(i))
+    return ids[q[:, 1] - lo[1], q[:, 0] - lo[0]].astype(np.int64)
+
+
+def barycentric(corners: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(m, 3) barycentric weights of points ``xy`` (m, 2) in triangles ``corners`` (m, 3, 2)
+    (scipy's ``Delaunay.transform`` computes them for every triangle, slowly, at first use)."""
+    p2 = corners[:, 2]
+    a, b = corners[:, 0] - p2, corners[:, 1] - p2
+    r = xy - p2
+    det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+    w0 = (r[:, 0] * b[:, 1] - r[:, 1] * b[:, 0]) / det
+    w1 = (a[:, 0] * r[:, 1] - a[:, 1] * r[:, 0]) / det
+    return np.stack([w0, w1, 1.0 - w0 - w1], axis=1)
+
+
 def interpolate_depth(
     sample_xy: np.ndarray,
     sample_depth: np.ndarray,
@@ -86,14 +116,12 @@ def interpolate_depth(
         except Exception:  # degenerate (collinear) samples
             tri = None
         if tri is not None:
-            simplex = tri.find_simplex(query_xy)
+            simplex = locate(tri, query_xy)
             inside = simplex >= 0
             corners = tri.simplices[simplex[inside]]  # (m, 3)
             d = inv[corners]
             smooth = d.max(1) <= max_ratio * d.min(1)
-            t = tri.transform[simplex[inside]]  # (m, 3, 2): barycentric transform
-            b = np.einsum("mij,mj->mi", t[:, :2], query_xy[inside] - t[:, 2])
-            w = np.concatenate([b, 1.0 - b.sum(1, keepdims=True)], axis=1)
+            w = barycentric(tri.points[corners], query_xy[inside])
             lin = (w * d).sum(1)
             vals = np.where(smooth, lin, np.nan)
             out[np.nonzero(inside)[0]] = vals
