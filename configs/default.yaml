@@ -21,7 +21,7 @@ frontend:
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
   coarse_patches: 192       # patches aligned frame to frame to locate each new frame (PnP)
   min_pnp_inliers: 20       # fewer PnP inliers than this and the frame is lost
-  sampler: random           # random | render
+  sampler: random           # random | render | auto (render where mapping is on)
   border: 8                 # px margin kept free of patch centres
 
 flow:

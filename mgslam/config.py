@@ -99,7 +99,7 @@ class FrontendConfig:
     relocalize_after: int = _f(lo=1)
     coarse_patches: int = _f(lo=4)
     min_pnp_inliers: int = _f(lo=4)
-    sampler: str = _f(choices=("random", "render"))
+    sampler: str = _f(choices=("random", "render", "auto"))
     border: int = _f(lo=0)
 
 

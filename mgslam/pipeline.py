@@ -72,7 +72,10 @@ def build_pipeline(
 
 
 def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> PatchSampler:
-    """``random``, or ``render`` (render-guided; needs the running ``mapper``)."""
+    """``random``, ``render`` (render-guided; needs the running ``mapper``) or ``auto`` (render
+    where a mapper runs, else random)."""
+    if kind == "auto":
+        kind = "render" if mapper is not None else "random"
     if kind == "random":
         return RandomSampler(border=border, seed=seed)
     if kind == "render":
@@ -87,4 +90,4 @@ def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> Patch
             radius=c["sampler_radius"],
             downscale=c["sampler_downscale"],
         )
-    raise MgslamError(f"sampler {kind!r} is not available (known: random, render)")
+    raise MgslamError(f"sampler {kind!r} is not available (known: random, render, auto)")

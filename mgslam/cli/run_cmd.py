@@ -94,9 +94,10 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-map", action="store_true", help="disable Gaussian mapping")
     p.add_argument(
         "--sampler",
-        choices=("random", "render"),
+        choices=("random", "render", "auto"),
         default=None,
-        help="patch centres: random (DPVO, default) or render (where the map renders worst)",
+        help="patch centres: random (DPVO, default), render (where the map renders worst) or "
+        "auto (render where mapping is on)",
     )
     p.add_argument("--max-frames", type=int, metavar="N", help="track at most N frames")
     p.add_argument("--stride", type=int, metavar="K", help="use every K-th frame")
