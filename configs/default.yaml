@@ -83,11 +83,11 @@ mapping:
   lr_opacity: 0.05
   lr_colours: 0.01
   train_downscale: 4        # window training renders at 1/k resolution (CPU time)
-  final_seconds: 20.0       # final refinement budget in seconds (0: final_iterations steps)
-  final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
+  final_seconds: 15.0       # final refinement budget in seconds (0: final_iterations steps)
+  final_downscale: 4        # coarse phase of the final refinement at 1/k resolution ...
   final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
   mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
-  seed_stride: 8            # px grid of extra Gaussians where the map renders badly (0: patches only)
+  seed_stride: 16           # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
   seed_depth_ratio: 0.0     # >0: seed depths linear between patches only where their depths
