@@ -88,6 +88,7 @@ mapping:
   final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
   mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
   seed_stride: 16           # px grid of extra Gaussians where the map renders badly (0: patches only)
+  seed_downscale: 8         # ... judged by one render at 1/k resolution per keyframe
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
   seed_depth_ratio: 0.0     # >0: seed depths linear between patches only where their depths
@@ -96,7 +97,7 @@ mapping:
   sampler_cells_x: 8        # render-guided sampling: grid cells across the image
   sampler_cells_y: 6
   sampler_radius: 8         # px suppressed around each chosen centre
-  sampler_downscale: 2      # the sampler renders at 1/k resolution
+  sampler_downscale: 8      # the sampler renders at 1/k resolution (one render a frame)
 
 run:
   seed: 0

@@ -179,6 +179,7 @@ class MappingConfig:
     final_fine_fraction: float = _f(**FRACTION)
     mode: str = _f(choices=("paper", "dense"))
     seed_stride: int = _f(lo=0)
+    seed_downscale: int = _f(lo=1)
     seed_alpha: float = _f(**FRACTION)
     seed_error: float = _f(lo=0)
     seed_depth_ratio: float = _f(lo=0)

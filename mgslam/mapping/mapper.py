@@ -271,7 +271,8 @@ class Mapper:
         return torch.as_tensor(img, dtype=torch.float32, device=self.device) / 255.0
 
     def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
-        factors = {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}
+        c = self.cfg
+        factors = {1, int(c["train_downscale"]), int(c["final_downscale"]), self._seed_factor()}
         return {f: self._resize(image, f) for f in factors}
 
     def _add_keyframe(self, job: _Job) -> None:
@@ -306,8 +307,8 @@ class Mapper:
         h, w = self.intr.height, self.intr.width
         wanted = np.ones((h, w), dtype=bool)
         if len(self.map):
-            # where the map renders badly, judged at the window training's resolution
-            f = int(self.cfg["train_downscale"])
+            # where the map renders badly, judged at a coarse resolution (one render a keyframe)
+            f = self._seed_factor()
             intr = scaled_intrinsics(self.intr, f)
             out = render_snapshot(self.snapshot(), pose, intr, self.background)
             err = (out.rgb - view.images[f]).abs().mean(-1)
@@ -319,6 +320,9 @@ class Mapper:
         xy, depth = self._depth_samples(view, pose)
         ratio = float(self.cfg.get("seed_depth_ratio", 0.0))
         return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride, ratio)
+
+    def _seed_factor(self) -> int:
+        return int(self.cfg.get("seed_downscale", self.cfg["train_downscale"]))
 
     def _depth_samples(self, view: _View, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels and depths of this keyframe's patches and of recent keyframes' patches."""
@@ -445,7 +449,7 @@ class Mapper:
             self.stats.pruned += self.map.prune(c["prune_opacity"])
         return done
 
-    def keyframe_psnr(self, downscale: int = 2, most: int = 12) -> float | None:
+    def keyframe_psnr(self, downscale: int = 4, most: int = 8) -> float | None:
         """Mean PSNR of the map rendered at (at most ``most``, evenly spread) keyframes it was
         trained on, at 1/``downscale`` resolution."""
         if not self.views or len(self.map) == 0:
