@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import shutil
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -211,6 +212,11 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(
         ]
         poses[i] = f.gt_pose
         mapper.submit(i, f.timestamp, f.image, centres, 1.0 / d, dict(poses))
+        if i == 0:  # let the worker train one window (keyframes still queued at the end are
+            for _ in range(600):  # only added: the final refinement trains them)
+                if mapper.stats.window_updates:
+                    break
+                time.sleep(0.1)
     mapper.finish()
     s = mapper.summary()
     assert s["keyframes"] == 3 and s["gaussians"] > 500 and s["window_updates"] >= 1
