@@ -21,7 +21,7 @@ frontend:
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
   coarse_patches: 192       # patches aligned frame to frame to locate each new frame (PnP)
   min_pnp_inliers: 20       # fewer PnP inliers than this and the frame is lost
-  sampler: random           # random | render
+  sampler: random           # random | render | auto (render where mapping is on)
   border: 8                 # px margin kept free of patch centres
   max_edge_rotation: 0.0    # degrees a target camera may be turned from a patch's host for an edge (0: any)
 
@@ -71,7 +71,7 @@ loop:
 mapping:
   enabled: true
   window: 7
-  iterations: 10            # window training steps per keyframe (CPU: each step renders once)
+  iterations: 3             # window training steps per keyframe (CPU: each step renders once)
   final_iterations: 100     # refinement steps over all keyframes after tracking (final_seconds 0)
   ssim_weight: 0.2
   scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
@@ -85,11 +85,13 @@ mapping:
   lr_scales: 0.005
   lr_opacity: 0.05
   lr_colours: 0.01
-  train_downscale: 2        # window training renders at 1/k resolution (CPU time)
-  final_seconds: 400.0      # final refinement budget in seconds (0: final_iterations steps)
-  final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
-  final_fine_fraction: 0.25 # ... then this last fraction of the budget at full resolution
-  seed_stride: 4            # px grid of extra Gaussians where the map renders badly (0: patches only)
+  train_downscale: 4        # window training renders at 1/k resolution (CPU time)
+  final_seconds: 15.0       # final refinement budget in seconds (0: final_iterations steps)
+  final_downscale: 4        # coarse phase of the final refinement at 1/k resolution ...
+  final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
+  mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
+  seed_stride: 16           # px grid of extra Gaussians where the map renders badly (0: patches only)
+  seed_downscale: 8         # ... judged by one render at 1/k resolution per keyframe
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
   seed_depth_ratio: 0.0     # >0: seed depths linear between patches only where their depths
@@ -98,8 +100,9 @@ mapping:
   sampler_cells_x: 8        # render-guided sampling: grid cells across the image
   sampler_cells_y: 6
   sampler_radius: 8         # px suppressed around each chosen centre
-  sampler_downscale: 2      # the sampler renders at 1/k resolution
+  sampler_downscale: 8      # the sampler renders at 1/k resolution (one render a frame)
 
 run:
   seed: 0
   threads: 0                # 0: torch/numpy defaults
+  device: auto              # auto | cpu | cuda: mapper, rasterizer and patch network (auto: CUDA if present)

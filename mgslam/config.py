@@ -99,7 +99,7 @@ class FrontendConfig:
     relocalize_after: int = _f(lo=1)
     coarse_patches: int = _f(lo=4)
     min_pnp_inliers: int = _f(lo=4)
-    sampler: str = _f(choices=("random", "render"))
+    sampler: str = _f(choices=("random", "render", "auto"))
     border: int = _f(lo=0)
     max_edge_rotation: float = _f(lo=0)
 
@@ -178,7 +178,9 @@ class MappingConfig:
     final_seconds: float = _f(lo=0)
     final_downscale: int = _f(lo=1)
     final_fine_fraction: float = _f(**FRACTION)
+    mode: str = _f(choices=("paper", "dense"))
     seed_stride: int = _f(lo=0)
+    seed_downscale: int = _f(lo=1)
     seed_alpha: float = _f(**FRACTION)
     seed_error: float = _f(lo=0)
     seed_depth_ratio: float = _f(lo=0)
@@ -190,10 +192,11 @@ class MappingConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """The run's seed and thread count (0: the libraries' defaults)."""
+    """The run's seed, thread count (0: the libraries' defaults) and torch device."""
 
     seed: int = _f(lo=0)
     threads: int = _f(lo=0)
+    device: str = _f(choices=("auto", "cpu", "cuda"))
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from typing import Any
 from mgslam.backend import make_backend
 from mgslam.backend.solvers import GraphBackend
 from mgslam.camera import Intrinsics
+from mgslam.device import resolve_device
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import make_flow
 from mgslam.frontend.sampler import PatchSampler, RandomSampler
@@ -40,17 +41,20 @@ def build_pipeline(
     """The configured backend, tracker, mapper and loop closer; keyframes go to the mapper, the
     closer, then ``listeners``."""
     front, back, seed = config["frontend"], config["backend"], config["run"]["seed"]
+    uses_torch = config["mapping"]["enabled"] or config["flow"]["kind"] != "lk"
+    # torch (about a second to import) only where a part runs on it: tracking-only start-up
+    device = resolve_device(str(config["run"].get("device", "cpu"))) if uses_torch else "cpu"
     backend = make_backend(back["kind"], back)
     mapper = None
     if config["mapping"]["enabled"]:
         from mgslam.mapping.mapper import Mapper
 
-        mapper = Mapper(config["mapping"], intrinsics, seed=seed)
+        mapper = Mapper(config["mapping"], intrinsics, seed=seed, device=device)
     tracker = Tracker(
         front,
         intrinsics,
         backend,
-        make_flow(config["flow"]),
+        make_flow(config["flow"], device),
         make_sampler(front["sampler"], front["border"], seed, mapper),
         huber=back["huber"] * intrinsics.pixel_scale,
         depth_prior_rel=back["depth_prior_sigma"],
@@ -70,7 +74,10 @@ def build_pipeline(
 
 
 def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> PatchSampler:
-    """``random``, or ``render`` (render-guided; needs the running ``mapper``)."""
+    """``random``, ``render`` (render-guided; needs the running ``mapper``) or ``auto`` (render
+    where a mapper runs, else random)."""
+    if kind == "auto":
+        kind = "render" if mapper is not None else "random"
     if kind == "random":
         return RandomSampler(border=border, seed=seed)
     if kind == "render":
@@ -85,4 +92,4 @@ def make_sampler(kind: str, border: int, seed: int, mapper: Any = None) -> Patch
             radius=c["sampler_radius"],
             downscale=c["sampler_downscale"],
         )
-    raise MgslamError(f"sampler {kind!r} is not available (known: random, render)")
+    raise MgslamError(f"sampler {kind!r} is not available (known: random, render, auto)")

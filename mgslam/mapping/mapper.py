@@ -3,8 +3,13 @@
 It runs beside tracking in a worker thread: the tracker's keyframe listener only copies what the
 mapper needs (image, patch centres and inverse depths, the backend's current keyframe poses)
 into a queue, so tracking never waits for training. When the worker falls behind it adds every
-queued keyframe and trains once on the newest window. Poses always come from the backend; a
+queued keyframe and trains once on the newest window; the keyframes still queued when tracking
+ends are only added (the final refinement trains them). Poses always come from the backend; a
 keyframe whose estimate changed (a loop closure) carries its Gaussians along.
+
+``mode`` ``paper`` makes Gaussians from the keyframes' patches only (the paper: no
+densification); ``dense`` adds grid seeds where the map renders badly. Every tensor lives on
+``device`` (``run.device``; the rasterizer takes gsplat's CUDA path for CUDA tensors).
 
 Time on a CPU is the limit (each step renders once), so window training renders at
 1/``train_downscale`` resolution and the final refinement has a budget in seconds: random
@@ -44,19 +49,23 @@ def scaled_intrinsics(intr: Intrinsics, factor: int) -> Intrinsics:
     return intr.resized(intr.width // factor, intr.height // factor)
 
 
-def view_matrix(pose: np.ndarray) -> torch.Tensor:
+def view_matrix(pose: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
     """World-to-camera 4x4 of a camera-to-world pose."""
-    return torch.as_tensor(np.linalg.inv(np.asarray(pose, dtype=np.float64)), dtype=torch.float32)
+    inv = np.linalg.inv(np.asarray(pose, dtype=np.float64))
+    return torch.as_tensor(inv, dtype=torch.float32, device=device)
 
 
 def render_snapshot(
     snap: MapSnapshot, pose: np.ndarray, intr: Intrinsics, background: torch.Tensor | None = None
 ) -> RenderOutput:
-    """Render a map snapshot at camera-to-world ``pose`` (no gradients)."""
+    """Render a map snapshot at camera-to-world ``pose`` (no gradients), on its device."""
+    dev = snap.means.device
+    if background is not None:
+        background = background.to(dev)
     with torch.no_grad():
         return render(
             snap.means, snap.quats, snap.scales, snap.opacities, snap.colours,
-            view_matrix(pose), torch.as_tensor(intr.K, dtype=torch.float32),
+            view_matrix(pose, dev), torch.as_tensor(intr.K, dtype=torch.float32, device=dev),
             intr.width, intr.height, background,
         )  # fmt: skip
 
@@ -108,16 +117,18 @@ class Mapper:
         intrinsics: Intrinsics,
         threaded: bool = True,
         seed: int = 0,
+        device: torch.device | str = "cpu",
     ):
         self.cfg = dict(config)
         self.intr = intrinsics
         self.rng = np.random.default_rng(seed)
-        self.map = GaussianMap({})
+        self.device = torch.device(device)
+        self.map = GaussianMap({}, device=self.device)
         self.views: list[_View] = []
         self.poses: dict[int, np.ndarray] = {}
         self.scene_depth: float | None = None
         self.stats = MapperStats()
-        self.background = torch.zeros(3)
+        self.background = torch.zeros(3, device=self.device)
         self._lock = threading.Lock()
         self._queue: queue.Queue[_Job | None] = queue.Queue()
         self._error: BaseException | None = None
@@ -197,7 +208,7 @@ class Mapper:
     def render_rgb(self, pose: np.ndarray, downscale: int = 1) -> np.ndarray | None:
         """The rendered RGB (H, W, 3) float in [0, 1] as numpy, for the render-guided sampler."""
         out = self.render(pose, downscale)
-        return None if out is None else out.rgb.clamp(0, 1).numpy()
+        return None if out is None else out.rgb.clamp(0, 1).cpu().numpy()
 
     def save(self, path: str) -> None:
         with self._lock:
@@ -226,21 +237,22 @@ class Mapper:
             stop = jobs[-1] is None
             jobs = [j for j in jobs if j is not None]
             try:
-                if jobs:
-                    self._process(jobs)
+                if jobs:  # the last keyframes: added, trained by the final refinement
+                    self._process(jobs, train=not stop)
             except BaseException as exc:  # reported by submit/finish in the caller's thread
                 self._error = exc
                 return
             if stop:
                 return
 
-    def _process(self, jobs: list[_Job]) -> None:
+    def _process(self, jobs: list[_Job], train: bool = True) -> None:
         t = time.perf_counter()
         self.stats.merged_jobs += len(jobs) - 1
         for job in jobs:
             self._update_poses(job.poses)
             self._add_keyframe(job)
-        self._train_window()
+        if train:
+            self._train_window()
         self.stats.busy_s += time.perf_counter() - t
 
     def _update_poses(self, poses: Mapping[int, np.ndarray]) -> None:
@@ -256,10 +268,11 @@ class Mapper:
             if factor <= 1
             else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
         )
-        return torch.as_tensor(img, dtype=torch.float32) / 255.0
+        return torch.as_tensor(img, dtype=torch.float32, device=self.device) / 255.0
 
     def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
-        factors = {1, int(self.cfg["train_downscale"]), int(self.cfg["final_downscale"])}
+        c = self.cfg
+        factors = {1, int(c["train_downscale"]), int(c["final_downscale"]), self._seed_factor()}
         return {f: self._resize(image, f) for f in factors}
 
     def _add_keyframe(self, job: _Job) -> None:
@@ -289,23 +302,27 @@ class Mapper:
     def _grid_seeds(self, job: _Job, view: _View, pose: np.ndarray) -> tuple:
         stride = int(self.cfg["seed_stride"])
         empty = (torch.zeros(0, 3),) * 3
-        if stride <= 0:
+        if stride <= 0 or self.cfg.get("mode", "dense") == "paper":
             return empty
         h, w = self.intr.height, self.intr.width
         wanted = np.ones((h, w), dtype=bool)
         if len(self.map):
-            # where the map renders badly, judged at the window training's resolution
-            f = int(self.cfg["train_downscale"])
+            # where the map renders badly, judged at a coarse resolution (one render a keyframe)
+            f = self._seed_factor()
             intr = scaled_intrinsics(self.intr, f)
             out = render_snapshot(self.snapshot(), pose, intr, self.background)
             err = (out.rgb - view.images[f]).abs().mean(-1)
-            bad = ((out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])).numpy()
+            bad = (out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])
+            bad = bad.cpu().numpy()
             rows = np.minimum(np.arange(h) // f, bad.shape[0] - 1)
             cols = np.minimum(np.arange(w) // f, bad.shape[1] - 1)
             wanted = bad[rows[:, None], cols[None, :]]
         xy, depth = self._depth_samples(view, pose)
         ratio = float(self.cfg.get("seed_depth_ratio", 0.0))
         return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride, ratio)
+
+    def _seed_factor(self) -> int:
+        return int(self.cfg.get("seed_downscale", self.cfg["train_downscale"]))
 
     def _depth_samples(self, view: _View, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels and depths of this keyframe's patches and of recent keyframes' patches."""
@@ -393,7 +410,7 @@ class Mapper:
         """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time; returns the
         number of steps taken."""
         intr = scaled_intrinsics(self.intr, downscale)
-        K = torch.as_tensor(intr.K, dtype=torch.float32)  # noqa: N806
+        K = torch.as_tensor(intr.K, dtype=torch.float32, device=self.device)  # noqa: N806
         c = self.cfg
         unit = self.scene_depth or 1.0
         order: list[int] = []
@@ -410,7 +427,7 @@ class Mapper:
             act = self.map.activated(params)
             out = render(
                 **act,
-                viewmat=view_matrix(self.poses[view.frame]),
+                viewmat=view_matrix(self.poses[view.frame], self.device),
                 K=K,
                 width=intr.width,
                 height=intr.height,
@@ -432,7 +449,7 @@ class Mapper:
             self.stats.pruned += self.map.prune(c["prune_opacity"])
         return done
 
-    def keyframe_psnr(self, downscale: int = 2, most: int = 12) -> float | None:
+    def keyframe_psnr(self, downscale: int = 4, most: int = 8) -> float | None:
         """Mean PSNR of the map rendered at (at most ``most``, evenly spread) keyframes it was
         trained on, at 1/``downscale`` resolution."""
         if not self.views or len(self.map) == 0:
@@ -451,7 +468,7 @@ class Mapper:
         return float(np.mean(values))
 
     def _images_at(self, view: _View, factor: int) -> torch.Tensor:
-        full = (view.images[1].numpy() * 255).round().astype(np.uint8)
+        full = (view.images[1].cpu().numpy() * 255).round().astype(np.uint8)
         return self._resize(full, factor)
 
 
