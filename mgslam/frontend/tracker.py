@@ -105,15 +105,9 @@ class Tracker:
             config["min_pnp_inliers"],
         )
         self.edges = WindowEdges(
-            self.graph,
-            backend,
-            projector,
-            flow,
-            self.images,
-            self.stats.timings,
-            huber,
+            self.graph, backend, projector, flow, self.images, self.stats.timings, huber,
             config["max_edge_rotation"],
-        )
+        )  # fmt: skip
         self.keyframe_policy = KeyframePolicy(
             self.graph,
             backend,
