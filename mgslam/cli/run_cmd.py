@@ -155,7 +155,8 @@ def main(args: argparse.Namespace) -> int:
         preset = preset_for(kind)
     overrides = [_cli_layer(args)]
     config = load_config(preset, args.config, [*args.overrides, *overrides])
-    resolve_device(config["run"]["device"])  # '--device cuda' without CUDA: refused up front
+    if config["run"]["device"] == "cuda":  # refused up front without CUDA (auto: no torch import)
+        resolve_device("cuda")
     data = config["data"]
     if path is None:
         path = default_sequence()
