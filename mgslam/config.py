@@ -22,6 +22,7 @@ from typing import Any
 
 import yaml
 
+from mgslam.device import DEVICES
 from mgslam.errors import MgslamError
 
 
@@ -196,7 +197,7 @@ class RunConfig:
 
     seed: int = _f(lo=0)
     threads: int = _f(lo=0)
-    device: str = _f(choices=("auto", "cpu", "cuda"))
+    device: str = _f(choices=DEVICES)
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mgslam.bench.record import make_record, write_record
+from mgslam.bench.record import markdown_table, write_table_record
 from mgslam.errors import MgslamError
 from mgslam.frontend.patchnet.checkpoint import load_checkpoint
 from mgslam.frontend.patchnet.correlation import patch_grid
@@ -182,13 +182,10 @@ def slam_main(argv: list[str]) -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     columns, table = comparison_table(rows, flows)
-    print(" | ".join(columns))
-    for row in table:
-        print(" | ".join(row))
+    print(markdown_table(columns, table))
     if args.record:
         command = " ".join(["tools/bench_patchnet.py", *sys.argv[1:]])
-        record = make_record("table", command, ROOT, columns=columns, rows=table)
-        print(f"wrote {write_record(args.record, record)}")
+        print(f"wrote {write_table_record(args.record, command, ROOT, columns, table)}")
     return 0
 
 

@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from mgslam.bench.record import make_record, write_record
+from mgslam.bench.record import markdown_table, write_table_record
 
 ROOT = Path(__file__).resolve().parents[1]
 MGSLAM = str(ROOT / ".venv" / "bin" / "mgslam")
@@ -104,12 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="mgslam-map-") as tmp:
         work = args.work or Path(tmp)
         rows = [run_case(c, work, args.frames, args.extra) for c in cases]
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
-    print("\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows]))
+    print(markdown_table(COLUMNS, rows))
     if args.record:
         command = " ".join(["tools/map_record.py", *(argv if argv is not None else sys.argv[1:])])
-        record = make_record("table", command, ROOT, columns=COLUMNS, rows=rows)
-        print(f"wrote {write_record(args.record, record)}")
+        print(f"wrote {write_table_record(args.record, command, ROOT, COLUMNS, rows)}")
     return 0
 
 

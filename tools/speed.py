@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from mgslam.bench.record import make_record, write_record
+from mgslam.bench.record import write_table_record
 from mgslam.bench.speed import interleaved, summarize
 from mgslam.data.synthetic import default_sequence
 from mgslam.errors import MgslamError
@@ -78,26 +78,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     if not args.no_record:
         command = " ".join(["tools/speed.py", *(argv if argv is not None else sys.argv[1:])])
-        record = make_record(
-            "table",
-            command,
-            ROOT,
-            columns=[
-                "pair",
-                "ours fps",
-                "reference before",
-                "reference after",
-                "ratio",
-                "start-up",
-                "ATE",
-            ],
-            rows=rows,
-            summary=s,
-            sequence=str(sequence),
+        columns = [
+            "pair", "ours fps", "reference before", "reference after", "ratio", "start-up", "ATE",
+        ]  # fmt: skip
+        path = args.record or ROOT / "docs" / "results" / "speed.json"
+        written = write_table_record(
+            path, command, ROOT, columns, rows, summary=s, sequence=str(sequence)
         )
-        print(
-            f"wrote {write_record(args.record or ROOT / 'docs' / 'results' / 'speed.json', record)}"
-        )
+        print(f"wrote {written}")
     return 0
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mgslam.bench.record import make_record, write_record
+from mgslam.bench.record import markdown_table, write_table_record
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "real"
@@ -125,9 +125,7 @@ def table_rows(outcomes: list[Outcome]) -> list[list[str | int]]:
 
 
 def format_table(outcomes: list[Outcome]) -> str:
-    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + " --- |" * len(COLUMNS)]
-    lines += ["| " + " | ".join(map(str, row)) + " |" for row in table_rows(outcomes)]
-    return "\n".join(lines)
+    return markdown_table(COLUMNS, table_rows(outcomes))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -164,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(outcomes))
     if args.record:
         command = " ".join(["tools/stress_real.py", *(argv if argv is not None else sys.argv[1:])])
-        record = make_record("table", command, ROOT, columns=COLUMNS, rows=table_rows(outcomes))
-        print(f"wrote {write_record(args.record, record)}")
+        written = write_table_record(args.record, command, ROOT, COLUMNS, table_rows(outcomes))
+        print(f"wrote {written}")
     return 0 if all(o.finished for o in outcomes) else 1
 
 

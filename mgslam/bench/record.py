@@ -4,7 +4,8 @@ A record (``docs/results/NAME.json`` in the repository) holds ``kind`` (``benchm
 ``rows`` as ``mgslam.bench.summary.summarize`` makes them, with the trials in ``records``;
 ``table``: ready ``columns`` and ``rows`` of cells), ``command``, ``commit`` (and ``dirty``:
 uncommitted changes in the tracked files), ``date`` (UTC) and ``machine``. ``table_markdown``
-renders one or more records as the markdown table tools/readme_tables.py puts in the README.
+renders one or more records as the markdown table tools/readme_tables.py puts in the README;
+``write_table_record`` is how the tools put a ``table`` on record.
 """
 
 from __future__ import annotations
@@ -96,6 +97,19 @@ def write_record(path: str | Path, record: dict[str, Any]) -> Path:
     return path
 
 
+def write_table_record(
+    path: str | Path,
+    command: str,
+    repo: str | Path,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[Any]],
+    **content: Any,
+) -> Path:
+    """Put a ``table`` record of ``command`` (run in the checkout ``repo``) in ``path``."""
+    record = make_record("table", command, repo, columns=list(columns), rows=rows, **content)
+    return write_record(path, record)
+
+
 def read_record(path: str | Path) -> dict[str, Any]:
     """A record file, checked for the fields every record has."""
     path = Path(path)
@@ -129,8 +143,13 @@ def table_markdown(records: Sequence[dict[str, Any]]) -> str:
     columns = records[0]["columns"]
     if any(r["columns"] != columns for r in records):
         raise MgslamError("the records of one table must have the same columns")
+    return markdown_table(columns, [row for r in records for row in r["rows"]])
+
+
+def markdown_table(columns: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A markdown table of ``rows`` of cells under ``columns`` (None shows as '-')."""
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for r in records for row in r["rows"]]
+    lines += ["| " + " | ".join(_cell(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
 
 

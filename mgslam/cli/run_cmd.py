@@ -8,6 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from mgslam.device import DEVICES
 from mgslam.errors import MgslamError
 
 RUN_MARKER = "summary.json"
@@ -104,7 +105,7 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="random seed (patch sampling)")
     p.add_argument(
         "--device",
-        choices=("auto", "cpu", "cuda"),
+        choices=DEVICES,
         default=None,
         help="torch device of the mapper, rasterizer and patch network (run.device): auto "
         "(CUDA where torch sees one, default), cpu or cuda",

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from mgslam.bench.dso import dso_binary, dso_trial, match_frames
-from mgslam.bench.record import make_record, write_record
+from mgslam.bench.record import write_table_record
 from mgslam.config import load_config
 from mgslam.data.detect import detect_kind, open_sequence, preset_for
 from mgslam.data.folder import image_size
@@ -208,10 +208,9 @@ def main(argv: list[str] | None = None) -> int:
         command = " ".join(
             ["tools/peers/run_dso.py", *(argv if argv is not None else sys.argv[1:])]
         )
-        record = make_record(
-            "table", command, ROOT, columns=COLUMNS, rows=table_rows(records), trials=records
-        )
-        print(f"wrote {write_record(args.record, record)}")
+        rows = table_rows(records)
+        written = write_table_record(args.record, command, ROOT, COLUMNS, rows, trials=records)
+        print(f"wrote {written}")
     return 0
 
 
