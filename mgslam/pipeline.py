@@ -18,6 +18,7 @@ from mgslam.camera import Intrinsics
 from mgslam.device import resolve_device
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import make_flow
+from mgslam.frontend.patchnet import runs_on_torch
 from mgslam.frontend.sampler import PatchSampler, RandomSampler
 from mgslam.frontend.tracker import KeyframeListener, Tracker
 from mgslam.mapping.render_sampler import RenderGuidedSampler
@@ -41,7 +42,8 @@ def build_pipeline(
     """The configured backend, tracker, mapper and loop closer; keyframes go to the mapper, the
     closer, then ``listeners``."""
     front, back, seed = config["frontend"], config["backend"], config["run"]["seed"]
-    uses_torch = config["mapping"]["enabled"] or config["flow"]["kind"] != "lk"
+    flow = config["flow"]
+    uses_torch = config["mapping"]["enabled"] or runs_on_torch(flow["kind"], flow)
     # torch (about a second to import) only where a part runs on it: tracking-only start-up
     device = resolve_device(str(config["run"].get("device", "cpu"))) if uses_torch else "cpu"
     backend = make_backend(back["kind"], back)
@@ -54,7 +56,7 @@ def build_pipeline(
         front,
         intrinsics,
         backend,
-        make_flow(config["flow"], device),
+        make_flow(flow, device),
         make_sampler(front["sampler"], front["border"], seed, mapper),
         huber=back["huber"] * intrinsics.pixel_scale,
         depth_prior_rel=back["depth_prior_sigma"],

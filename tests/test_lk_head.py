@@ -159,3 +159,28 @@ def test_installed_package_finds_the_shipped_head(tmp_path: Path):
     assert out.returncode == 0, out.stderr
     path, kind = out.stdout.split()
     assert Path(path).is_relative_to(site) and kind == "LKHeadFlow"
+
+
+def test_only_the_patch_network_needs_torch():
+    from mgslam.frontend.patchnet import runs_on_torch
+
+    assert not runs_on_torch("lk", FLOW_CONFIG)
+    assert not runs_on_torch("learned", FLOW_CONFIG)
+    assert not runs_on_torch("learned", {**FLOW_CONFIG, "weights": "my_head.npz"})
+    assert runs_on_torch("learned", {**FLOW_CONFIG, "head": "patchnet"})
+    assert runs_on_torch("learned", {**FLOW_CONFIG, "weights": "net.pt"})
+    assert runs_on_torch("dpvo", {**FLOW_CONFIG, "weights": "dpvo.pth"})
+
+
+def test_tracking_with_the_lk_head_does_not_import_torch(tmp_path: Path):
+    code = (
+        "import sys\n"
+        "from mgslam.cli.main import main\n"
+        "main(['run', '--max-frames', '10', '--no-map', '--no-loop', '--quiet', '--flow',"
+        f" 'learned', '--out', {str(tmp_path / 'run')!r}])\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "False"

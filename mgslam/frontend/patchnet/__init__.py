@@ -11,7 +11,18 @@ from mgslam.errors import MgslamError
 # the checkpoint ``--flow learned`` uses when the config names none (shipped only if it beats LK)
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "patchnet.pt"
 
-__all__ = ["DEFAULT_WEIGHTS", "make_learned_flow"]
+__all__ = ["DEFAULT_WEIGHTS", "make_learned_flow", "runs_on_torch"]
+
+
+def runs_on_torch(kind: str, config: Mapping) -> bool:
+    """Whether the flow ``kind`` with this flow config runs the torch patch network ('learned'
+    with the shipped LK head or an ``.npz`` head is numpy and OpenCV only)."""
+    if kind == "lk":
+        return False
+    weights = str(config.get("weights") or "")
+    head = str(config.get("head") or "")
+    head_weights = not weights or weights.endswith(".npz")
+    return not (kind == "learned" and head != "patchnet" and head_weights)
 
 
 def make_learned_flow(kind: str, config: Mapping, device: Any = "cpu"):
@@ -23,8 +34,7 @@ def make_learned_flow(kind: str, config: Mapping, device: Any = "cpu"):
     released checkpoint as ``weights``.
     """
     weights = str(config.get("weights") or "")
-    head = str(config.get("head") or "")
-    if kind == "learned" and head != "patchnet" and (not weights or weights.endswith(".npz")):
+    if not runs_on_torch(kind, config):
         from mgslam.frontend.patchnet.head import make_head_flow
 
         return make_head_flow(config, weights)
