@@ -26,7 +26,11 @@ frontend:
   max_edge_rotation: 0.0    # degrees a target camera may be turned from a patch's host for an edge (0: any)
 
 flow:
-  kind: lk                  # lk | learned (LK + the shipped head) | dpvo
+  # learned (LK + the shipped head) against lk, back to back (docs/results/flow-lk-learned.json,
+  # --no-loop --no-map, seeds 0-2): lower median ATE on both held-out rooms and both KITTI clips,
+  # fr1/rpy even (4.26 / 4.15 cm; seeds 0-3 4.16 / 4.17; with loop closure 3.98 / 3.96), the
+  # same frame rate; the three-lap loop with loop closure 0.45 against 0.64 cm (seed 0)
+  kind: learned             # lk | learned (LK + the shipped head) | dpvo
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
   head_sigma: 0.5           # px; LK-head weight per axis p * s^2 / (s^2 + variance)
