@@ -6,11 +6,10 @@
 data:
   width: 1024
   height: 480
-# Driving: the learned flow (LK + the shipped head) against lk, --no-map, seeds 0-3 on the clips of
-# ../shared/data/real: kitti_clip2 35.8 cm against 43.9 cm median ATE, kitti_clip1 5.4 against
-# 5.6 cm (tools/bench_patchnet.py, seeds 0-2: 32 against 45 cm and 3.9 against 6.2 cm).
-flow:
-  kind: learned
+# Driving: the learned flow (the default, LK + the shipped head) against lk, --no-map, seeds 0-3 on
+# the clips of ../shared/data/real, before the edge-rotation limit below: kitti_clip2 35.8 cm
+# against 43.9 cm median ATE, kitti_clip1 5.4 against 5.6 cm (with the limit:
+# docs/results/flow-lk-learned.json).
 # Turns: no window edge between a patch's host and a target camera turned more than 25 degrees
 # from it (the patch flow moves a patch rigidly and cannot follow its perspective change; on
 # kitti_clip2's curve, 2-2.7 degrees a frame, edges otherwise span up to 13 frames, 35 degrees).
