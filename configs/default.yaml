@@ -15,7 +15,7 @@ frontend:
   keyframe_threshold: 25.0  # px mean flow below which a frame is dropped (DPVO: 15 at 1/4 res)
   keyframe_rotation_weight: 1.0  # share of the whole flow in that motion, the rest translation-only (DPVO: 0.5)
   motion_damping: 0.5       # damped linear motion model
-  init_frames: 8            # frames collected before initialization
+  init_frames: 8            # the two-view start waits up to 4x this many frames, then slides on
   init_min_parallax: 8.0    # px median flow needed to initialize
   iterations: 1             # flow/optimization rounds per frame (2: +60 % time, no better)
   relocalize_after: 3       # lost frames in a row before tracking starts a new segment
