@@ -77,20 +77,21 @@ mapping:
   scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
   scale_weight: 1.0
   prune_opacity: 0.005
-  # learning rates: SplaTAM's for quaternions and opacities; means (relative to the median
-  # scene depth), scales and colours 4-5x SplaTAM's, since a CPU affords far fewer steps
-  # (measured on the synthetic loop: +1.5 dB non-keyframe PSNR at the same time budget)
-  lr_means: 2.0e-4
-  lr_quats: 0.001
-  lr_scales: 0.005
-  lr_opacity: 0.05
-  lr_colours: 0.01
+  # learning rates: 3x SplaTAM's for quaternions and opacities; means (relative to the median
+  # scene depth), scales and colours 12-15x SplaTAM's, since a CPU affords far fewer steps
+  # (synthetic loop, 100-150 final steps at 1/2 resolution: 3x the former 4-5x rates +1.2 dB
+  # non-keyframe PSNR, 5x +0.1 dB more)
+  lr_means: 6.0e-4
+  lr_quats: 0.003
+  lr_scales: 0.015
+  lr_opacity: 0.15
+  lr_colours: 0.03
   train_downscale: 4        # window training renders at 1/k resolution (CPU time)
-  final_seconds: 15.0       # final refinement budget in seconds (0: final_iterations steps)
-  final_downscale: 4        # coarse phase of the final refinement at 1/k resolution ...
+  final_seconds: 28.0       # final refinement budget in seconds (0: final_iterations steps)
+  final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
   final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
   mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
-  seed_stride: 16           # px grid of extra Gaussians where the map renders badly (0: patches only)
+  seed_stride: 8            # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_downscale: 8         # ... judged by one render at 1/k resolution per keyframe
   seed_alpha: 0.9           # ... i.e. where rendered alpha is below this
   seed_error: 0.25          # ... or the mean L1 colour error is above this (gross errors only)
@@ -101,6 +102,8 @@ mapping:
   sampler_cells_y: 6
   sampler_radius: 8         # px suppressed around each chosen centre
   sampler_downscale: 8      # the sampler renders at 1/k resolution (one render a frame)
+  threads: 1                # torch threads of the mapper's training on a CPU (0: torch's default;
+                            # 2 beside the tracker on 2 cores: ~10x slower steps, threads spin)
 
 run:
   seed: 0

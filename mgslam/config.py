@@ -189,6 +189,7 @@ class MappingConfig:
     sampler_cells_y: int = _f(lo=1)
     sampler_radius: int = _f(lo=0)
     sampler_downscale: int = _f(lo=1)
+    threads: int = _f(lo=0)
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from mgslam.errors import MgslamError
@@ -31,3 +33,20 @@ def resolve_device(name: str) -> Any:
     if name == "cuda" and not cuda_available():
         raise MgslamError("device 'cuda' requested but torch sees no CUDA GPU (use --device cpu)")
     return torch.device(name)
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` (> 0) for the block, then restored (OpenMP keeps the
+    setting per calling thread: the mapper's worker and the caller's refinement set their own)."""
+    import torch
+
+    if n <= 0:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)

@@ -65,6 +65,42 @@ def test_mapper_on_a_device_and_its_modes(mode: str) -> None:
     assert isinstance(rgb, np.ndarray) and rgb.shape == (60, 80, 3)
 
 
+def test_torch_threads_are_set_per_block_and_restored() -> None:
+    from mgslam.device import torch_threads
+
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with torch_threads(0):  # 0: left as it is
+        assert torch.get_num_threads() == before
+
+
+def test_mapper_trains_with_its_threads(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``mapping.threads`` holds for window training and the final refinement on a CPU (two
+    torch threads beside the tracker on a busy two-core machine made steps ~10x slower)."""
+    import mgslam.mapping.mapper as mapper_module
+
+    seen: list[int] = []
+    real = mapper_module.render
+
+    def spy(*args: object, **kwargs: object) -> object:
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(mapper_module, "render", spy)
+    cfg = dict(load_config("default", [], [])["mapping"])
+    cfg.update(train_downscale=1, iterations=2, final_iterations=2, final_seconds=0.0)
+    assert cfg["threads"] == 1
+    before = torch.get_num_threads()
+    mapper = Mapper(cfg, INTR, threaded=False)
+    image, centres, inv = _scene(np.random.default_rng(0))
+    mapper.submit(0, 0.0, image, centres, inv, {0: np.eye(4)})
+    mapper.finish()
+    assert len(seen) >= 4 and set(seen) == {1}  # 4 steps and the keyframe PSNR
+    assert torch.get_num_threads() == before
+
+
 def test_patch_network_takes_the_device() -> None:
     from mgslam.frontend.patchnet.learned_flow import LearnedFlow
     from mgslam.frontend.patchnet.network import PatchNet, PatchNetConfig

@@ -34,10 +34,11 @@ import torch
 from tqdm import tqdm
 
 from mgslam.camera import Intrinsics
+from mgslam.device import torch_threads
 from mgslam.mapping.gaussians import GaussianMap, MapSnapshot
 from mgslam.mapping.losses import photometric_loss, psnr, scale_penalty
 from mgslam.mapping.rasterizer import RenderOutput, render
-from mgslam.mapping.seeding import grid_seeds, patch_gaussians
+from mgslam.mapping.seeding import grid_seeds, patch_gaussians, window_depth_samples
 
 SPLATAM_LRS = ("lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_colours")
 
@@ -203,7 +204,9 @@ class Mapper:
         snap = self.snapshot()
         if len(snap) == 0:
             return None
-        return render_snapshot(snap, pose, scaled_intrinsics(self.intr, downscale), self.background)
+        intr = scaled_intrinsics(self.intr, downscale)
+        with torch_threads(self._threads()):  # the tracker's thread (render-guided sampler)
+            return render_snapshot(snap, pose, intr, self.background)
 
     def render_rgb(self, pose: np.ndarray, downscale: int = 1) -> np.ndarray | None:
         """The rendered RGB (H, W, 3) float in [0, 1] as numpy, for the render-guided sampler."""
@@ -245,14 +248,19 @@ class Mapper:
             if stop:
                 return
 
+    def _threads(self) -> int:
+        """``threads`` for training on a CPU (0: torch's default; CUDA: not set)."""
+        return int(self.cfg.get("threads", 0)) if self.device.type == "cpu" else 0
+
     def _process(self, jobs: list[_Job], train: bool = True) -> None:
         t = time.perf_counter()
         self.stats.merged_jobs += len(jobs) - 1
-        for job in jobs:
-            self._update_poses(job.poses)
-            self._add_keyframe(job)
-        if train:
-            self._train_window()
+        with torch_threads(self._threads()):
+            for job in jobs:
+                self._update_poses(job.poses)
+                self._add_keyframe(job)
+            if train:
+                self._train_window()
         self.stats.busy_s += time.perf_counter() - t
 
     def _update_poses(self, poses: Mapping[int, np.ndarray]) -> None:
@@ -300,7 +308,7 @@ class Mapper:
         self.views.append(view)
 
     def _grid_seeds(self, job: _Job, view: _View, pose: np.ndarray) -> tuple:
-        stride = int(self.cfg["seed_stride"])
+        stride, window = int(self.cfg["seed_stride"]), int(self.cfg["window"])
         empty = (torch.zeros(0, 3),) * 3
         if stride <= 0 or self.cfg.get("mode", "dense") == "paper":
             return empty
@@ -317,34 +325,13 @@ class Mapper:
             rows = np.minimum(np.arange(h) // f, bad.shape[0] - 1)
             cols = np.minimum(np.arange(w) // f, bad.shape[1] - 1)
             wanted = bad[rows[:, None], cols[None, :]]
-        xy, depth = self._depth_samples(view, pose)
+        others = [(v.patch_xy, v.patch_depth, self.poses[v.frame]) for v in self.views[-window:]]
+        xy, depth = window_depth_samples(view.patch_xy, view.patch_depth, pose, others, self.intr)
         ratio = float(self.cfg.get("seed_depth_ratio", 0.0))
         return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride, ratio)
 
     def _seed_factor(self) -> int:
         return int(self.cfg.get("seed_downscale", self.cfg["train_downscale"]))
-
-    def _depth_samples(self, view: _View, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels and depths of this keyframe's patches and of recent keyframes' patches."""
-        xy, depth = [view.patch_xy], [view.patch_depth]
-        world_to_cam = np.linalg.inv(pose)
-        for other in self.views[-int(self.cfg["window"]) :]:
-            p = self.poses[other.frame]
-            cam = np.stack(
-                [(other.patch_xy[:, 0] - self.intr.cx) / self.intr.fx * other.patch_depth,
-                 (other.patch_xy[:, 1] - self.intr.cy) / self.intr.fy * other.patch_depth,
-                 other.patch_depth], axis=1,
-            )  # fmt: skip
-            world = cam @ p[:3, :3].T + p[:3, 3]
-            here = world @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-            z = here[:, 2]
-            front = z > 1e-3
-            u = self.intr.fx * here[front, 0] / z[front] + self.intr.cx
-            v = self.intr.fy * here[front, 1] / z[front] + self.intr.cy
-            inside = (u >= 0) & (u <= self.intr.width - 1) & (v >= 0) & (v <= self.intr.height - 1)
-            xy.append(np.stack([u[inside], v[inside]], axis=1))
-            depth.append(z[front][inside])
-        return np.concatenate(xy), np.concatenate(depth)
 
     def _set_learning_rates(self) -> None:
         c = self.cfg
@@ -387,17 +374,18 @@ class Mapper:
             file=sys.stderr,
         )
         done = 0
-        for factor, share in phases:
-            if share <= 0:
-                continue
-            if seconds > 0:
-                done += self._optimize(self.views, None, factor, bar, seconds * share)
-            else:
-                done += self._optimize(self.views, round(iterations * share), factor, bar)
-        bar.close()
-        self.stats.final_s += time.perf_counter() - t
-        self.stats.final_steps += done
-        self.stats.keyframe_psnr = self.keyframe_psnr()
+        with torch_threads(self._threads()):
+            for factor, share in phases:
+                if share <= 0:
+                    continue
+                if seconds > 0:
+                    done += self._optimize(self.views, None, factor, bar, seconds * share)
+                else:
+                    done += self._optimize(self.views, round(iterations * share), factor, bar)
+            bar.close()
+            self.stats.final_s += time.perf_counter() - t
+            self.stats.final_steps += done
+            self.stats.keyframe_psnr = self.keyframe_psnr()
 
     def _optimize(
         self,

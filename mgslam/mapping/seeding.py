@@ -39,6 +39,30 @@ def back_project(
     return cam @ pose[:3, :3].T + pose[:3, 3]
 
 
+def window_depth_samples(
+    xy: np.ndarray,
+    depth: np.ndarray,
+    pose: np.ndarray,
+    others: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    intr: Intrinsics,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and z-depths of a keyframe's patches (``xy``, ``depth``, camera-to-world ``pose``)
+    and of the patches of ``others`` ((xy, depth, pose) of recent keyframes) projected into it."""
+    xys, depths = [xy], [depth]
+    world_to_cam = np.linalg.inv(pose)
+    for oxy, odepth, opose in others:
+        world = back_project(oxy, odepth, opose, intr)
+        here = world @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        z = here[:, 2]
+        front = z > 1e-3
+        u = intr.fx * here[front, 0] / z[front] + intr.cx
+        v = intr.fy * here[front, 1] / z[front] + intr.cy
+        inside = (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
+        xys.append(np.stack([u[inside], v[inside]], axis=1))
+        depths.append(z[front][inside])
+    return np.concatenate(xys), np.concatenate(depths)
+
+
 def pixel_scales(depth: np.ndarray, intr: Intrinsics, pixels: float = 1.0) -> np.ndarray:
     """The paper's scales (z/fx, z/fy, 2z/(fx+fy)), times ``pixels``."""
     return pixels * np.stack(
