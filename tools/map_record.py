@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -67,8 +68,10 @@ def run_case(case: Case, work: Path, frames: int, extra: list[str]) -> list[str 
     mapping = summary.get("mapping") or {}
     psnr = ssim = "-"
     if mapping:
+        # scoring only (not timed): one torch thread, as two spin for minutes on a busy 2-core CPU
         subprocess.run([MGSLAM, "eval-map", str(out), "--every", "3", "--no-lpips", "--json",
-                        str(out / "eval.json")], capture_output=True, check=True)  # fmt: skip
+                        str(out / "eval.json")], capture_output=True, check=True,
+                       env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
         group = json.loads((out / "eval.json").read_text())["non_keyframes"]
         psnr, ssim = f"{group['psnr']:.2f}", f"{group['ssim']:.3f}"
     ate = (summary.get("ate") or {}).get("ate.rmse")
