@@ -17,6 +17,7 @@ from mgslam.factors.reprojection import PairEdges
 from mgslam.frontend.flow_types import FlowResult, PatchFlow
 from mgslam.frontend.patch_graph import EdgeSet, PatchGraph, PatchPositions
 from mgslam.frontend.projection import PatchProjector
+from mgslam.geometry import rotation_angle
 
 MIN_CONFIDENCE = 0.05
 MIN_EDGES = 3
@@ -173,8 +174,7 @@ class WindowEdges:
         rel = np.einsum(
             "nji,jk->nik", self.backend.poses(np.asarray(frames))[:, :3, :3], pose[:3, :3]
         )
-        cos = np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-        within = np.degrees(np.arccos(cos)) <= self.max_rotation
+        within = np.degrees(rotation_angle(rel)) <= self.max_rotation
         return [f for f, ok in zip(frames, within, strict=True) if ok]
 
     def repredict(self, n: int, threshold: float = 1.5) -> bool:

@@ -30,6 +30,7 @@ import numpy as np
 
 from mgslam.camera import Intrinsics
 from mgslam.frontend.flow import to_grey
+from mgslam.geometry import rotation_angle
 from mgslam.loop.detection import LoopVerifier, Verification, find_candidates
 from mgslam.loop.embedding import ImageEmbedder, make_embedder
 from mgslam.loop.index import KeyframeIndex, thumbnail
@@ -74,8 +75,7 @@ def _stderr(message: str) -> None:
 
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle (degrees) of the rotation between the rotation parts of poses ``a`` and ``b``."""
-    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+    return math.degrees(float(rotation_angle(a[:3, :3].T @ b[:3, :3])))
 
 
 class LoopCloser:
