@@ -2,6 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
+# OpenBLAS (numpy's copy and OpenCV's, behind cv2.gemm) spins its idle threads on sched_yield
+# after every small product: on two cores that cost the learned flow a fifth of its speed and
+# gained nothing. One thread each, set before either library loads, unless the caller chose.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import importlib
 import sys

@@ -38,6 +38,7 @@ INLIER_PX = 2.0  # an edge whose LK target is this close to the truth counts as 
 MAX_CORRECTION = 2.0  # px per axis: the head refines LK, it does not replace it
 WEIGHTS_DIR = Path(__file__).resolve().parent  # shipped heads: package data *.npz here
 DEFAULT_HEAD = "lk_head"
+CHUNK_EDGES = 128  # fewest edges per thread of the head's features and MLP
 
 _SIDE = PATCH + 2 * RADIUS
 _OFF = np.arange(_SIDE, dtype=np.float32) - (_SIDE - 1) / 2.0
@@ -337,8 +338,16 @@ class LKHeadFlow:
             shape[sel] = images[int(targets[sel[0]])].shape[:2]
         if n == 0:
             return stats, np.zeros((0, 5), np.float32)
-        feats = edge_features(host, window, centres, guesses, stats, (shape[:, 0], shape[:, 1]))
-        return stats, self.model(feats)
+
+        def head(rows: np.ndarray) -> np.ndarray:
+            st = LKStats(stats.forward[rows], stats.photo[rows], stats.ok[rows])
+            size = (shape[rows, 0], shape[rows, 1])
+            feats = edge_features(host[rows], window[rows], centres[rows], guesses[rows], st, size)
+            return self.model(feats)
+
+        # features and MLP in row chunks on the pair threads (numpy and OpenCV release the GIL)
+        chunks = np.array_split(np.arange(n), max(1, min(cv2.getNumThreads(), n // CHUNK_EDGES)))
+        return stats, np.concatenate(self._pairs.map(head, chunks))
 
     def predict(
         self,
