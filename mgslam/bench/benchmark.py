@@ -171,11 +171,17 @@ class TrialSpec:
     overrides: tuple[tuple[str, Any], ...] = ()  # extra config keys for ours: ("a.b", value)
 
 
+def _thread_env(threads: int) -> dict[str, str]:
+    """Thread limits of a trial process: ``threads`` for OpenMP and MKL, one for OpenBLAS (its
+    idle threads spin after every small product, as in the ``mgslam`` command)."""
+    n = str(max(int(threads), 1))
+    return {"OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": n}
+
+
 def _limit_threads(threads: int) -> None:
     """Pin numpy/torch/OpenCV to ``threads`` threads in this (trial) process."""
     n = max(int(threads), 1)
-    for name in _THREAD_VARS:  # for libraries loaded later; the pool sets them at start
-        os.environ[name] = str(n)
+    os.environ.update(_thread_env(n))  # for libraries loaded later; the pool sets them at start
     import cv2
 
     cv2.setNumThreads(n)
@@ -367,7 +373,7 @@ def run_trials(
         elif executor == "process":
             context = multiprocessing.get_context("spawn")
             saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-            os.environ.update({k: str(max(specs[0].threads, 1)) for k in _THREAD_VARS})
+            os.environ.update(_thread_env(specs[0].threads))
             try:
                 pool = ProcessPoolExecutor(
                     max_workers=max(int(jobs), 1), mp_context=context, max_tasks_per_child=1
