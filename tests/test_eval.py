@@ -16,6 +16,7 @@ from mgslam.errors import MgslamError
 from mgslam.eval.align import align, umeyama
 from mgslam.eval.associate import associate, nearest_stamps
 from mgslam.eval.metrics import ate, evaluate, evaluate_files, format_figures, rpe
+from mgslam.eval.offset import fit_reference_offset
 from mgslam.eval.plot import plot_trajectories, top_view_axes
 from mgslam.geometry import make_pose, rot_to_quat
 from mgslam.trajectory import Trajectory, read_trajectory
@@ -402,3 +403,34 @@ def test_agrees_with_evo_on_random_trajectories(seed: int) -> None:
                 metric.process_data((copy.deepcopy(ref_evo), copy.deepcopy(est_evo)))
                 for key, value in metric.get_all_statistics().items():
                     assert getattr(stats, key) == pytest.approx(value, abs=1e-8), (mode, key)
+
+
+def _turning_about_a_pivot(n: int = 120) -> Trajectory:
+    """A camera swung by hand: roll/pitch/yaw about a pivot 25 cm behind and below it, which
+    itself drifts (without that drift an offset towards the pivot is only a change of scale)."""
+    rng = np.random.default_rng(4)
+    angles = np.cumsum(rng.normal(0.0, 0.04, (n, 3)), axis=0)
+    drift = np.cumsum(rng.normal(0.0, 0.005, (n, 3)), axis=0)
+    pivot_in_camera = np.array([0.0, 0.1, -0.25])
+    poses = []
+    for a, d in zip(angles, drift, strict=True):
+        r = Rotation.from_rotvec(a).as_matrix()
+        poses.append(make_pose(r, np.array([1.0, 2.0, 1.5]) + d - r @ pivot_in_camera))
+    return Trajectory(np.arange(n) / 30.0, np.array(poses))
+
+
+def test_reference_offset_fit_recovers_a_lever_arm_and_leaves_exact_runs_alone():
+    gt = _turning_about_a_pivot()
+    lever = np.array([-0.015, 0.06, -0.08])
+    moved = gt.poses.copy()
+    moved[:, :3, 3] += gt.poses[:, :3, :3] @ lever  # the estimate tracks a point beside the camera
+    est = Trajectory(gt.timestamps, moved).transformed(
+        make_pose(Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix(), np.array([5.0, -1.0, 0.2])),
+        0.4,
+    )
+    fit = fit_reference_offset(gt, est)
+    assert fit.ate_before > 0.005  # 1.0 cm
+    np.testing.assert_allclose(fit.offset, lever, atol=1e-4)
+    assert fit.ate_after < 1e-4
+    exact = fit_reference_offset(gt, gt)
+    assert np.abs(exact.offset).max() < 1e-9 and exact.ate_after < 1e-9

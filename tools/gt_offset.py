@@ -1,0 +1,50 @@
+"""ATE of runs before and after fitting a fixed offset of the ground truth's reference point.
+
+    .venv/bin/python tools/gt_offset.py RUN_OR_TUM [...] --gt GROUNDTRUTH [--align sim3|se3]
+
+Each argument is a run folder (its trajectory.tum) or a trajectory file; poses are associated
+with the ground truth by timestamp as ``mgslam eval`` does. Prints per run the ATE, the fitted
+offset (cm, camera frame) and the ATE with it (mgslam.eval.offset): one offset that every run
+shares and that removes much of the error points at the ground truth's reference point, or at a
+bias common to the runs, rather than at drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mgslam.errors import MgslamError
+from mgslam.eval.associate import associate
+from mgslam.eval.offset import fit_reference_offset
+from mgslam.trajectory import read_trajectory
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path, help="run folders or trajectory files")
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth trajectory")
+    p.add_argument("--align", choices=("sim3", "se3"), default="sim3")
+    p.add_argument("--max-diff", type=float, default=0.01, help="association tolerance (s)")
+    args = p.parse_args(argv)
+    try:
+        gt = read_trajectory(args.gt)
+        for run in args.runs:
+            path = run / "trajectory.tum" if run.is_dir() else run
+            est = read_trajectory(path)
+            gi, ei = associate(gt, est, args.max_diff, gt_name=str(args.gt), est_name=str(path))
+            fit = fit_reference_offset(gt.subset(gi), est.subset(ei), args.align == "sim3")
+            offset = ", ".join(f"{100 * v:+.2f}" for v in fit.offset)
+            before, after = 100 * fit.ate_before, 100 * fit.ate_after
+            print(
+                f"{run}: {len(gi)} poses, ATE {before:.2f} cm; offset ({offset}) cm: {after:.2f} cm"
+            )
+    except MgslamError as exc:
+        print(f"gt_offset: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
