@@ -14,6 +14,7 @@ from shared_data import SHARED_DATA
 from mgslam.camera import Intrinsics
 from mgslam.cli.main import main
 from mgslam.data import synthetic
+from mgslam.data.blur import exposure_blur, frame_velocity
 from mgslam.data.synthetic import (
     FURNITURE_CLEARANCE,
     WALL_MARGIN,
@@ -369,3 +370,51 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0]
     assert main(argv + ["--overwrite"]) == 0
+
+
+def _gradient_energy(img: np.ndarray, axis: int) -> float:
+    return float(np.abs(np.diff(img[20:-20, 20:-20].astype(float), axis=axis)).mean())
+
+
+def test_exposure_blur_smears_along_the_camera_motion():
+    rng = np.random.default_rng(2)
+    grey = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.0)
+    grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    depth = np.full(grey.shape, 2.0, np.float32)
+    calib = Intrinsics(fx=150.0, fy=150.0, cx=80.0, cy=60.0, width=160, height=120)
+    yaw = np.eye(4)
+    yaw[:3, :3] = cv2.Rodrigues(np.array([[0.0], [0.1], [0.0]]))[0]  # about the camera's y axis
+    assert np.array_equal(exposure_blur(grey, depth, calib, yaw, 0.0), grey)
+    blurred = exposure_blur(grey, depth, calib, yaw, 0.5)  # about 7.5 px of horizontal sweep
+    across = _gradient_energy(blurred, 1) / _gradient_energy(grey, 1)  # measured 0.22
+    along = _gradient_energy(blurred, 0) / _gradient_energy(grey, 0)  # 0.56 (resampling softens)
+    assert across < 0.3 and along > 2 * across
+    # a pure forward motion smears radially: nothing at the centre, most at the border
+    poses = np.stack([np.eye(4)] * 3)
+    poses[:, 2, 3] = [0.0, 0.2, 0.4]
+    forward = frame_velocity(poses, 1)
+    np.testing.assert_allclose(forward[:3, 3], [0.0, 0.0, 0.2], atol=1e-12)
+    zoomed = exposure_blur(grey, depth, calib, forward, 0.5).astype(float)
+    change = np.abs(zoomed - grey)
+    assert change[50:70, 70:90].mean() < 0.5 * change[:20].mean()
+
+
+def test_synthetic_sequence_with_exposure_blurs_the_colour_frames_only(tmp_path: Path):
+    sharp = render_sequence(tmp_path / "sharp", "loop", 3, 1.0, 0, 160, 120, progress=False)
+    blurred = render_sequence(
+        tmp_path / "blur", "loop", 3, 1.0, 0, 160, 120, progress=False, exposure=0.8
+    )
+    assert json.loads((blurred / "synthetic.json").read_text())["exposure"] == 0.8
+    assert "exposure" not in json.loads((sharp / "synthetic.json").read_text())
+    for name in sorted(p.name for p in (sharp / "rgb").iterdir()):
+        a = cv2.imread(str(sharp / "rgb" / name), cv2.IMREAD_GRAYSCALE)
+        b = cv2.imread(str(blurred / "rgb" / name), cv2.IMREAD_GRAYSCALE)
+        assert _gradient_energy(b, 0) + _gradient_energy(b, 1) < 0.9 * (
+            _gradient_energy(a, 0) + _gradient_energy(a, 1)
+        )
+        depth_a = cv2.imread(str(sharp / "depth" / name), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(
+            depth_a, cv2.imread(str(blurred / "depth" / name), cv2.IMREAD_UNCHANGED)
+        )
+    with pytest.raises(MgslamError, match="exposure must be"):
+        render_sequence(tmp_path / "bad", "loop", 3, 1.0, 0, 160, 120, progress=False, exposure=1.5)

@@ -55,6 +55,14 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         action="store_true",
         help="replace OUT if it holds an earlier synthetic sequence",
     )
+    parser.add_argument(
+        "--exposure",
+        type=float,
+        default=0.0,
+        metavar="SHARE",
+        help="motion-blur each colour frame by the camera's motion over this share of the frame "
+        "interval, 0-1 (default: 0, sharp)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
     return parser
@@ -75,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         height=args.height,
         progress=not args.quiet,
         overwrite=args.overwrite,
+        exposure=args.exposure,
     )
     frames = sum(
         1 for line in (folder / "rgb.txt").read_text().splitlines() if line and line[0] != "#"

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from mgslam.atomic import write_json
 from mgslam.camera import Intrinsics
+from mgslam.data.blur import blur_frame, check_exposure
 from mgslam.data.synthetic_render import render_view
 from mgslam.data.synthetic_room import build_scene
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, SyntheticScene
@@ -305,9 +306,11 @@ def render_sequence(
     height: int = 480,
     progress: bool = True,
     overwrite: bool = False,
+    exposure: float = 0.0,
 ) -> Path:
     """Render a synthetic TUM RGB-D sequence into the folder ``out`` and return it.
 
+    ``exposure`` > 0 motion-blurs the colour frames (``mgslam.data.blur``), not the depths.
     The folder appears complete or not at all (rendered into ``.<name>.tmp`` beside it, then
     renamed). An existing non-empty ``out`` is refused unless ``overwrite`` is set and it holds a
     previous synthetic sequence (a ``synthetic.json``).
@@ -317,13 +320,10 @@ def render_sequence(
     if not target.name:
         raise MgslamError("not a folder that can be created", out)
     _check_numbers(frames, rate, seed)
-    for name, value in (("width", width), ("height", height)):
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | np.integer)
-            or not 16 <= value <= 4096
-        ):
-            raise MgslamError(f"{name} must be an integer from 16 to 4096, not {value!r}")
+    for name, v in (("width", width), ("height", height)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 16 <= v <= 4096:
+            raise MgslamError(f"{name} must be an integer from 16 to 4096, not {v!r}")
+    check_exposure(exposure)
     kind = _path_kind(path)
     _check_target(target, overwrite)
     scene = build_scene(int(seed))
@@ -354,6 +354,7 @@ def render_sequence(
         "room_m": [ROOM_MIN.tolist(), ROOM_MAX.tolist()],
         "min_furniture_clearance_m": round(clearance, 4),
     }
+    info.update({"exposure": float(exposure)} if exposure > 0 else {})
     if placement:
         info["placement"] = placement
     tmp = target.parent / f".{target.name}.tmp"
@@ -366,7 +367,7 @@ def render_sequence(
         raise MgslamError(f"cannot create the output folder: {exc.strerror or exc}", out) from None
     try:
         stamps = [f"{t:.6f}" for t in traj.timestamps]
-        _render_frames(scene, traj, intrinsics, stamps, tmp, progress, target.name)
+        _render_frames(scene, traj, intrinsics, stamps, tmp, progress, target.name, exposure)
         _write_text_files(tmp, stamps, traj, intrinsics, info)
         if target.is_dir():
             shutil.rmtree(target)
@@ -385,13 +386,15 @@ def _render_frames(
     folder: Path,
     progress: bool,
     label: str,
+    exposure: float = 0.0,
 ) -> None:
-    """Render every pose; PNG encoding runs in threads beside the next frame's rendering."""
+    """Render (and blur, ``exposure``) every pose; PNGs are encoded beside the next render."""
     pending: list[Future[None]] = []
     bar = tqdm(total=len(traj), desc=f"rendering {label}", unit="frame", disable=not progress)
     with ThreadPoolExecutor(max_workers=2) as pool, bar:
-        for stamp, pose in zip(stamps, traj.poses, strict=True):
+        for i, (stamp, pose) in enumerate(zip(stamps, traj.poses, strict=True)):
             rgb, depth = render_view(scene, pose, intrinsics)
+            rgb = blur_frame(rgb, depth, intrinsics, traj.poses, i, exposure)
             depth16 = np.clip(np.rint(depth * DEPTH_SCALE), 0, 65535).astype(np.uint16)
             pending.append(
                 pool.submit(_write_png, folder / "rgb" / f"{stamp}.png", rgb[:, :, ::-1])
