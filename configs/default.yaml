@@ -27,10 +27,9 @@ frontend:
 
 flow:
   # learned (LK + the shipped head) against lk, back to back (docs/results/flow-lk-learned.json,
-  # --no-loop --no-map, seeds 0-2): lower median ATE on both held-out rooms and both KITTI clips,
-  # fr1/rpy even (4.26 / 4.15 cm; seeds 0-3 4.16 / 4.17; with loop closure 3.98 / 3.96), 0.99 of
-  # lk's frame rate there (about 0.8 on a quiet machine: README "Speed"); the three-lap loop with
-  # loop closure 0.45 against 0.64 cm (seeds 0-2: 0.45 0.52 0.45)
+  # --no-loop --no-map, seeds 0-2): lower median ATE on both held-out rooms and both KITTI clips
+  # (by 22-42 %), higher on fr1/rpy (4.44 / 4.15 cm), 1.02 of lk's frame rate; the three-lap loop
+  # with loop closure 0.45 against 0.64 cm
   kind: learned             # lk | learned (LK + the shipped head) | dpvo
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
