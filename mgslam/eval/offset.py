@@ -38,8 +38,8 @@ def fit_reference_offset(gt: Trajectory, est: Trajectory, with_scale: bool = Tru
         r, t, s = umeyama(p_est, target, with_scale)
         return (s * p_est @ r.T + t - target).ravel()
 
-    def rmse(offset: np.ndarray) -> float:
-        return float(np.sqrt(3.0 * np.mean(residual(offset) ** 2)))
+    def rmse(res: np.ndarray) -> float:
+        return float(np.sqrt(3.0 * np.mean(res**2)))
 
     fit = least_squares(residual, np.zeros(3), x_scale=0.01, xtol=1e-12, ftol=1e-12)
-    return OffsetFit(fit.x, rmse(np.zeros(3)), rmse(fit.x))
+    return OffsetFit(fit.x, rmse(residual(np.zeros(3))), rmse(fit.fun))
