@@ -16,6 +16,7 @@ from mgslam.errors import MgslamError
 from mgslam.eval.align import align, umeyama
 from mgslam.eval.associate import associate, nearest_stamps
 from mgslam.eval.metrics import ate, evaluate, evaluate_files, format_figures, rpe
+from mgslam.eval.motion import camera_frame_steps, translation_agreement
 from mgslam.eval.offset import fit_reference_offset
 from mgslam.eval.plot import plot_trajectories, top_view_axes
 from mgslam.geometry import make_pose, rot_to_quat
@@ -434,3 +435,25 @@ def test_reference_offset_fit_recovers_a_lever_arm_and_leaves_exact_runs_alone()
     assert fit.ate_after < 1e-4
     exact = fit_reference_offset(gt, gt)
     assert np.abs(exact.offset).max() < 1e-9 and exact.ate_after < 1e-9
+
+
+def test_translation_agreement_tells_sideways_motion_mistaken_for_rotation():
+    """An estimate that turns the camera about its own centre (the pivot's sideways swing lost,
+    forward motion kept) agrees with the ground truth along z only; a scaled, moved copy agrees
+    on every axis."""
+    gt = _turning_about_a_pivot()
+    moved = gt.transformed(
+        make_pose(Rotation.from_rotvec([0.1, 0.5, -0.2]).as_matrix(), np.ones(3)), 3.0
+    )
+    exact = translation_agreement(gt, moved, step=5)
+    np.testing.assert_allclose(exact.correlation, 1.0, atol=1e-9)
+    np.testing.assert_allclose(exact.gt_rms, np.sqrt((camera_frame_steps(gt, 5) ** 2).mean(0)))
+    steps = camera_frame_steps(gt, 1)
+    lost = gt.poses.copy()  # keep each step's forward part only, chained in the estimate
+    for i, step in enumerate(steps):
+        lost[i + 1, :3, 3] = lost[i, :3, 3] + lost[i, :3, :3] @ np.array([0.0, 0.0, step[2]])
+    turned = translation_agreement(gt, Trajectory(gt.timestamps, lost), step=1)
+    assert turned.correlation[2] > 0.99
+    assert np.all(np.abs(turned.correlation[:2]) < 0.3)
+    with pytest.raises(ValueError, match="needs more than"):
+        translation_agreement(gt, moved, step=len(gt))
