@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from mgslam.camera import Intrinsics
+from mgslam.data.synthetic import default_sequence
 from mgslam.errors import MgslamError
 from mgslam.factors.reprojection import PairEdges, pair_quadratics
 from mgslam.frontend.flow import LKFlow, make_flow
@@ -173,6 +174,7 @@ def test_only_the_patch_network_needs_torch():
 
 
 def test_tracking_with_the_lk_head_does_not_import_torch(tmp_path: Path):
+    default_sequence()  # a cold cache renders the built-in sequence here, not inside the limit
     code = (
         "import sys\n"
         "from mgslam.cli.main import main\n"
