@@ -5,7 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mgslam.mapping.rasterizer import gsplat_available, project_gaussians, render
+from mgslam.mapping.rasterizer import (
+    MIN_FILL,
+    _chunks,
+    gsplat_available,
+    project_gaussians,
+    render,
+)
 from mgslam.mapping.reference import render_reference
 
 W, H = 40, 30
@@ -125,3 +131,19 @@ def test_gsplat_path_agrees_with_torch() -> None:  # pragma: no cover - needs a 
     )
     torch.testing.assert_close(gpu.rgb.cpu(), cpu.rgb, rtol=0, atol=2e-3)
     torch.testing.assert_close(gpu.alpha.cpu(), cpu.alpha, rtol=0, atol=2e-3)
+
+
+def test_chunks_cover_each_occupied_tile_once_with_bounded_padding():
+    count = torch.tensor([0, 5, 40, 33, 1, 0, 12, 10, 9, 40, 7, 2, 31])
+    budget = 100
+    chunks = _chunks(count, budget)
+    tiles = torch.cat(chunks)
+    assert sorted(tiles.tolist()) == torch.nonzero(count).flatten().tolist()
+    for chunk in chunks:
+        c = count[chunk]
+        assert c[0] == c.max() and bool((c >= MIN_FILL * c[0]).all())
+        assert len(chunk) == 1 or len(chunk) * int(c[0]) <= budget
+    # the budget parts the two 40s from 33 and 31; the fill bound parts 12 and 10 from 9 (at half
+    # of the largest, 12, 10, 9 and 7 would share a block)
+    assert [count[ch].tolist() for ch in chunks[:3]] == [[40, 40], [33, 31], [12, 10]]
+    assert not any({12, 9} <= set(count[ch].tolist()) for ch in chunks)

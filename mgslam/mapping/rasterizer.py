@@ -36,6 +36,10 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 TILE_SIZE = 4
 CHUNK_PIXELS = 1 << 21  # (intersection, pixel) evaluations per chunk
+# a chunk's tiles hold at least this share of its largest tile's intersections: 0.8 against 0.5
+# cut padded slots (28 % of all at 1/2 resolution on the loop's 150-frame map) and a forward +
+# backward pass by 23 / 17 / 6 % at 1/4 / 1/2 / full resolution; 0.9 cost more chunks at 1/4
+MIN_FILL = 0.8
 
 
 class RenderOutput(NamedTuple):
@@ -186,8 +190,8 @@ def _bin(
 def _chunks(count: Tensor, budget: int) -> list[Tensor]:
     """Occupied tiles grouped, largest count first, into blocks of ~``budget`` padded slots.
 
-    A block ends when it would exceed the budget or when counts fall below half its largest,
-    which bounds the padding.
+    A block ends when it would exceed the budget or when counts fall below ``MIN_FILL`` of its
+    largest, which bounds the padding.
     """
     by_count = torch.argsort(count, descending=True, stable=True)
     counts = count[by_count].tolist()
@@ -197,7 +201,7 @@ def _chunks(count: Tensor, budget: int) -> list[Tensor]:
         k = counts[i]
         j = i + 1
         limit = max(1, budget // k)
-        while j < n and j - i < limit and counts[j] * 2 >= k and counts[j] > 0:
+        while j < n and j - i < limit and counts[j] >= MIN_FILL * k and counts[j] > 0:
             j += 1
         out.append(by_count[i:j])
         i = j
