@@ -108,6 +108,9 @@ mapping:
   sampler_downscale: 8      # the sampler renders at 1/k resolution (one render a frame)
   threads: 1                # torch threads of the mapper's training on a CPU (0: torch's default;
                             # 2 beside the tracker on 2 cores: ~10x slower steps, threads spin)
+  final_threads: 0          # torch threads of the final refinement on a CPU, which runs after
+                            # tracking (0: torch's default, every core; 1 on 2 cores: 1.5x the
+                            # time a step at 1/2 resolution)
 
 run:
   seed: 0

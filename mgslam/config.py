@@ -190,6 +190,7 @@ class MappingConfig:
     sampler_radius: int = _f(lo=0)
     sampler_downscale: int = _f(lo=1)
     threads: int = _f(lo=0)
+    final_threads: int = _f(lo=0)
 
 
 @dataclass(frozen=True)

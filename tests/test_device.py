@@ -77,8 +77,9 @@ def test_torch_threads_are_set_per_block_and_restored() -> None:
 
 
 def test_mapper_trains_with_its_threads(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``mapping.threads`` holds for window training and the final refinement on a CPU (two
-    torch threads beside the tracker on a busy two-core machine made steps ~10x slower)."""
+    """``mapping.threads`` holds for window training on a CPU (two torch threads beside the
+    tracker on a busy two-core machine made steps ~10x slower), ``mapping.final_threads`` for
+    the final refinement, which runs after tracking."""
     import mgslam.mapping.mapper as mapper_module
 
     seen: list[int] = []
@@ -90,14 +91,19 @@ def test_mapper_trains_with_its_threads(monkeypatch: pytest.MonkeyPatch) -> None
 
     monkeypatch.setattr(mapper_module, "render", spy)
     cfg = dict(load_config("default", [], [])["mapping"])
-    cfg.update(train_downscale=1, iterations=2, final_iterations=2, final_seconds=0.0)
-    assert cfg["threads"] == 1
+    assert cfg["threads"] == 1 and cfg["final_threads"] == 0
+    cfg.update(
+        train_downscale=1, iterations=2, final_iterations=2, final_seconds=0.0, final_threads=2
+    )
     before = torch.get_num_threads()
     mapper = Mapper(cfg, INTR, threaded=False)
     image, centres, inv = _scene(np.random.default_rng(0))
     mapper.submit(0, 0.0, image, centres, inv, {0: np.eye(4)})
+    window = list(seen)
+    seen.clear()
     mapper.finish()
-    assert len(seen) >= 4 and set(seen) == {1}  # 4 steps and the keyframe PSNR
+    assert len(window) >= 2 and set(window) == {1}
+    assert len(seen) >= 2 and set(seen) == {2}
     assert torch.get_num_threads() == before
 
 

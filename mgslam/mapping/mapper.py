@@ -248,9 +248,9 @@ class Mapper:
             if stop:
                 return
 
-    def _threads(self) -> int:
-        """``threads`` for training on a CPU (0: torch's default; CUDA: not set)."""
-        return int(self.cfg.get("threads", 0)) if self.device.type == "cpu" else 0
+    def _threads(self, key: str = "threads") -> int:
+        """``threads`` (or ``key``) for training on a CPU (0: torch's default; CUDA: not set)."""
+        return int(self.cfg.get(key, 0)) if self.device.type == "cpu" else 0
 
     def _process(self, jobs: list[_Job], train: bool = True) -> None:
         t = time.perf_counter()
@@ -374,7 +374,7 @@ class Mapper:
             file=sys.stderr,
         )
         done = 0
-        with torch_threads(self._threads()):
+        with torch_threads(self._threads("final_threads")):  # tracking has ended
             for factor, share in phases:
                 if share <= 0:
                     continue
