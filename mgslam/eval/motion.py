@@ -37,7 +37,9 @@ def translation_agreement(gt: Trajectory, est: Trajectory, step: int = 10) -> Ax
     """Agreement of associated trajectories (same length, pose i with pose i) over ``step``."""
     if len(gt) != len(est):
         raise ValueError(f"trajectories differ in length: {len(gt)} and {len(est)}")
-    if not 0 < step < len(gt) - 1:
+    if step < 1:
+        raise ValueError(f"step must be at least 1, got {step}")
+    if step >= len(gt) - 1:
         raise ValueError(f"step {step} needs more than {step + 1} poses, got {len(gt)}")
     g, e = camera_frame_steps(gt, step), camera_frame_steps(est, step)
     g0, e0 = g - g.mean(axis=0), e - e.mean(axis=0)

@@ -36,10 +36,7 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 TILE_SIZE = 4
 CHUNK_PIXELS = 1 << 21  # (intersection, pixel) evaluations per chunk
-# a chunk's tiles hold at least this share of its largest tile's intersections: 0.8 against 0.5
-# cut padded slots (28 % of all at 1/2 resolution on the loop's 150-frame map) and a forward +
-# backward pass by 23 / 17 / 6 % at 1/4 / 1/2 / full resolution; 0.9 cost more chunks at 1/4
-MIN_FILL = 0.8
+MIN_FILL = 0.8  # share of a chunk's largest tile count its tiles hold (0.5: 28 % slots padded)
 
 
 class RenderOutput(NamedTuple):
