@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         steps = [int(v) for v in args.steps.split(",") if v.strip()]
     except ValueError:
-        p.error(f"--steps must be comma-separated integers, got {args.steps!r}")
+        steps = []
+    if not steps or min(steps) < 1:
+        p.error(f"--steps must be comma-separated integers >= 1, got {args.steps!r}")
     try:
         gt = read_trajectory(args.gt)
         for run in args.runs:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mgslam.geometry import invert_pose
 from mgslam.trajectory import Trajectory
 
 
@@ -29,8 +30,7 @@ class AxisAgreement:
 def camera_frame_steps(trajectory: Trajectory, step: int) -> np.ndarray:
     """(n - step, 3) translations from pose i to pose i + step in camera i's frame."""
     poses = trajectory.poses
-    delta = poses[step:, :3, 3] - poses[:-step, :3, 3]
-    return np.einsum("nji,nj->ni", poses[:-step, :3, :3], delta)
+    return (invert_pose(poses[:-step]) @ poses[step:])[:, :3, 3]
 
 
 def translation_agreement(gt: Trajectory, est: Trajectory, step: int = 10) -> AxisAgreement:
