@@ -82,18 +82,21 @@ mapping:
   scale_weight: 1.0
   prune_opacity: 0.005
   # learning rates: 3x SplaTAM's for quaternions and opacities; means (relative to the median
-  # scene depth), scales and colours 12-15x SplaTAM's, since a CPU affords far fewer steps
+  # scene depth) and colours 12-15x SplaTAM's, scales 30x, since a CPU affords far fewer steps
   # (synthetic loop, 100-150 final steps at 1/2 resolution: 3x the former 4-5x rates +1.2 dB
   # non-keyframe PSNR, 5x +0.1 dB more)
   lr_means: 6.0e-4
   lr_quats: 0.003
-  lr_scales: 0.015
+  lr_scales: 0.03
   lr_opacity: 0.15
   lr_colours: 0.03
   train_downscale: 4        # window training renders at 1/k resolution (CPU time)
   final_seconds: 28.0       # final refinement budget in seconds (0: final_iterations steps)
   final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
   final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
+  final_lr_start: 2.0       # the final refinement's learning rates decay exponentially from
+  final_lr_end: 0.5         # ... these multiples of the lr_* above (built-in loop, 150 frames,
+                            # 150 steps: +0.8 dB non-keyframe PSNR against constant rates)
   mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + grid seeds
   seed_stride: 8            # px grid of extra Gaussians where the map renders badly (0: patches only)
   seed_downscale: 8         # ... judged by one render at 1/k resolution per keyframe

@@ -179,6 +179,8 @@ class MappingConfig:
     final_seconds: float = _f(lo=0)
     final_downscale: int = _f(lo=1)
     final_fine_fraction: float = _f(**FRACTION)
+    final_lr_start: float = _f(**POSITIVE)
+    final_lr_end: float = _f(**POSITIVE)
     mode: str = _f(choices=("paper", "dense"))
     seed_stride: int = _f(lo=0)
     seed_downscale: int = _f(lo=1)

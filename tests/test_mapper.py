@@ -247,6 +247,29 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(
     assert inside.sum() >= 2  # both of its cell
 
 
+def test_final_refinement_learning_rates_decay_across_both_phases(
+    sequence: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    frames = _frames(sequence)
+    cfg = _config(iterations=0, final_lr_start=2.0, final_lr_end=0.5)
+    mapper = Mapper(cfg, frames[0].intrinsics, threaded=False)
+    rng = np.random.default_rng(0)
+    f = frames[0]
+    centres = np.stack([rng.uniform(4, 75, 64), rng.uniform(4, 55, 64)], 1)
+    mapper.submit(0, f.timestamp, f.image, centres, np.full(64, 0.5), {0: f.gt_pose})
+    factors: list[float] = []
+    step = GaussianMap.step
+    monkeypatch.setattr(
+        GaussianMap, "step", lambda self, lr_scale=1.0: (factors.append(lr_scale), step(self))
+    )
+    mapper.finish()
+    assert len(factors) == 15  # 11 steps at 1/2 resolution, then 4 at full resolution
+    assert factors[0] == pytest.approx(2.0)
+    assert all(a > b for a, b in zip(factors, factors[1:], strict=False))
+    assert factors[11] == pytest.approx(2.0 * 0.25**0.75)  # the fine phase goes on from there
+    assert 0.5 < factors[-1] < 0.5 * 4 ** (1 / 4) + 1e-9
+
+
 def test_render_and_eval_map_commands(sequence: Path, tmp_path: Path) -> None:
     from mgslam.cli.main import main
     from mgslam.trajectory import Trajectory, write_tum

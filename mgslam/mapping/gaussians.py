@@ -174,8 +174,9 @@ class GaussianMap:
         }
 
     @torch.no_grad()
-    def step(self) -> None:
-        """One Adam step on the gradients held by the leaf parameters; colours stay in [0, 1]."""
+    def step(self, lr_scale: float = 1.0) -> None:
+        """One Adam step on the gradients held by the leaf parameters, every learning rate times
+        ``lr_scale``; colours stay in [0, 1]."""
         self.steps += 1
         b1, b2 = self.betas
         c1 = 1.0 - b1**self.steps
@@ -187,7 +188,7 @@ class GaussianMap:
             self._m[k].mul_(b1).add_(g, alpha=1 - b1)
             self._v[k].mul_(b2).addcmul_(g, g, value=1 - b2)
             denom = (self._v[k] / c2).sqrt_().add_(1e-15)
-            p.addcdiv_(self._m[k], denom, value=-self.lrs[k] / c1)
+            p.addcdiv_(self._m[k], denom, value=-self.lrs[k] * lr_scale / c1)
             p.grad = None
         self.params["colours"].clamp_(0.0, 1.0)
 

@@ -14,8 +14,9 @@ densification); ``dense`` adds grid seeds where the map renders badly. Every ten
 Time on a CPU is the limit (each step renders once), so window training renders at
 1/``train_downscale`` resolution and the final refinement has a budget in seconds: random
 keyframes at 1/``final_downscale`` resolution first, full resolution for its last
-``final_fine_fraction`` (coarse to fine; additions to the paper, which only says "several
-iterations").
+``final_fine_fraction`` (coarse to fine), its learning rates decaying exponentially from
+``final_lr_start`` to ``final_lr_end`` times the configured ones (additions to the paper, which
+only says "several iterations").
 """
 
 from __future__ import annotations
@@ -358,7 +359,8 @@ class Mapper:
 
         The budget is ``seconds`` of wall time when positive, else ``iterations`` steps. The
         first ``1 - final_fine_fraction`` of it trains at 1/``final_downscale`` resolution, the
-        rest at full resolution.
+        rest at full resolution. The learning rates decay exponentially over the whole budget, from
+        ``final_lr_start`` to ``final_lr_end`` times the configured ones.
         """
         if not self.views or (iterations <= 0 and seconds <= 0):
             return
@@ -373,15 +375,23 @@ class Mapper:
             disable=not progress,
             file=sys.stderr,
         )
-        done = 0
+        lr_start = float(self.cfg.get("final_lr_start", 1.0))
+        lr_end = float(self.cfg.get("final_lr_end", 1.0))
+        done, spent = 0, 0.0
         with torch_threads(self._threads("final_threads")):  # tracking has ended
             for factor, share in phases:
                 if share <= 0:
                     continue
+                decay = (  # this phase's share of the whole budget's exponential decay
+                    lr_start * (lr_end / lr_start) ** spent,
+                    lr_start * (lr_end / lr_start) ** (spent + share),
+                )
+                spent += share
                 if seconds > 0:
-                    done += self._optimize(self.views, None, factor, bar, seconds * share)
+                    done += self._optimize(self.views, None, factor, bar, seconds * share, decay)
                 else:
-                    done += self._optimize(self.views, round(iterations * share), factor, bar)
+                    steps = round(iterations * share)
+                    done += self._optimize(self.views, steps, factor, bar, decay=decay)
             bar.close()
             self.stats.final_s += time.perf_counter() - t
             self.stats.final_steps += done
@@ -394,9 +404,11 @@ class Mapper:
         downscale: int,
         bar: Any = None,
         seconds: float | None = None,
+        decay: tuple[float, float] = (1.0, 1.0),
     ) -> int:
-        """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time; returns the
-        number of steps taken."""
+        """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time, the learning
+        rates times a factor going exponentially from ``decay[0]`` to ``decay[1]`` over them;
+        returns the number of steps taken."""
         intr = scaled_intrinsics(self.intr, downscale)
         K = torch.as_tensor(intr.K, dtype=torch.float32, device=self.device)  # noqa: N806
         c = self.cfg
@@ -426,8 +438,12 @@ class Mapper:
                 act["scales"], c["scale_threshold"] * unit, unit
             )
             loss.backward()
+            if seconds is not None:
+                progress = min(1.0, (time.perf_counter() - start) / max(seconds, 1e-9))
+            else:
+                progress = done / max(steps or 1, 1)
             with self._lock:
-                self.map.step()
+                self.map.step(decay[0] * (decay[1] / decay[0]) ** progress)
             done += 1
             if bar is not None:
                 now = time.perf_counter()
