@@ -147,3 +147,38 @@ def test_chunks_cover_each_occupied_tile_once_with_bounded_padding():
     # of the largest, 12, 10, 9 and 7 would share a block)
     assert [count[ch].tolist() for ch in chunks[:3]] == [[40, 40], [33, 31], [12, 10]]
     assert not any({12, 9} <= set(count[ch].tolist()) for ch in chunks)
+
+
+@pytest.fixture(scope="module")
+def native_module():
+    from mgslam.mapping import native
+
+    if native.load(report=False) is None:
+        pytest.skip(f"the C++ compositor does not build here: {native.unavailable_reason()}")
+    return native
+
+
+@pytest.mark.parametrize("tile", [4, 8, 16])
+def test_native_compositor_matches_torch(native_module, tile: int) -> None:
+    scene = {k: v.float() for k, v in _scene(n=200, seed=tile).items()}
+    assert native_module.compositor(scene["colours"], None) is native_module.NativeComposite
+    out_c, grads_c = _run(render, scene, tile_size=tile)  # auto: the C++ compositor
+    out_t, grads_t = _run(render, scene, tile_size=tile, backend="torch")
+    for a, b in zip(out_c, out_t, strict=True):
+        torch.testing.assert_close(a, b, atol=2e-5, rtol=1e-4)
+    for k, g in grads_t.items():
+        assert g.abs().max() > 0, k
+        torch.testing.assert_close(grads_c[k], g, atol=1e-4 * float(g.abs().max()), rtol=1e-3)
+
+
+def test_native_compositor_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mgslam.mapping import native
+
+    monkeypatch.setenv("MGSLAM_NATIVE", "0")
+    assert native._build() == (None, "MGSLAM_NATIVE=0")
+    monkeypatch.setattr(native, "_state", {"module": None, "reason": "MGSLAM_NATIVE=0"})
+    fallback = object()
+    assert native.compositor(torch.zeros(2, 3), fallback) is fallback
+    scene = {k: v.float() for k, v in _scene().items()}
+    out, _ = _run(render, scene)  # the torch compositor, unchanged
+    torch.testing.assert_close(out.rgb, _run(render, scene, backend="torch")[0].rgb)

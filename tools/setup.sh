@@ -27,3 +27,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     .venv/bin/python -m pip install -q -c constraints.txt -e ".[test]"
     echo "$want" > "$stamp"
 fi
+
+# the mapper's C++ compositor, compiled once into torch's extension cache (seconds when built);
+# where it cannot be built mapping keeps the slower pure-torch compositor
+.venv/bin/python -m mgslam.mapping.native 2>&1 | grep -v "No CUDA runtime" >&2 || true

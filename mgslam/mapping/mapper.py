@@ -382,10 +382,8 @@ class Mapper:
             for factor, share in phases:
                 if share <= 0:
                     continue
-                decay = (  # this phase's share of the whole budget's exponential decay
-                    lr_start * (lr_end / lr_start) ** spent,
-                    lr_start * (lr_end / lr_start) ** (spent + share),
-                )
+                ratio = lr_end / lr_start  # this phase's share of the whole budget's decay
+                decay = (lr_start * ratio**spent, lr_start * ratio ** (spent + share))
                 spent += share
                 if seconds > 0:
                     done += self._optimize(self.views, None, factor, bar, seconds * share, decay)
@@ -438,12 +436,9 @@ class Mapper:
                 act["scales"], c["scale_threshold"] * unit, unit
             )
             loss.backward()
-            if seconds is not None:
-                progress = min(1.0, (time.perf_counter() - start) / max(seconds, 1e-9))
-            else:
-                progress = done / max(steps or 1, 1)
+            progress = (time.perf_counter() - start) / seconds if seconds else done / (steps or 1)
             with self._lock:
-                self.map.step(decay[0] * (decay[1] / decay[0]) ** progress)
+                self.map.step(decay[0] * (decay[1] / decay[0]) ** min(progress, 1.0))
             done += 1
             if bar is not None:
                 now = time.perf_counter()

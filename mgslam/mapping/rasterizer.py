@@ -1,4 +1,4 @@
-"""Differentiable 3D Gaussian rasterizer in pure torch (CPU), with an optional gsplat fast path.
+"""Differentiable 3D Gaussian rasterizer in pure torch, with C++ (CPU) and gsplat (CUDA) paths.
 
 A small functional API in the manner of gsplat:
 
@@ -20,7 +20,8 @@ a Gaussian's power over a tile's pixels is one matrix product (it is a quadratic
 coordinates) and colours are composited with a batched matrix product. Transmittance is a
 cumulative sum of log(1 - alpha) along K. The backward pass uses 3DGS's suffix sums (again
 cumulative sums) and the transposed matrix products; forward blocks are kept for it up to a
-memory bound and recomputed beyond. No per-Gaussian Python loops.
+memory bound and recomputed beyond. No per-Gaussian Python loops. ``native.py``'s C++ compositor
+computes the same sums a pixel at a time (several times faster; the tests compare the two).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
+
+from mgslam.mapping.native import compositor
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -401,12 +404,15 @@ def rasterize(
     background: Tensor | None = None,
     tile_size: int = TILE_SIZE,
     chunk_pixels: int = CHUNK_PIXELS,
+    native: bool = True,
 ) -> tuple[Tensor, Tensor]:
-    """Composite per-Gaussian ``features`` (N, C); returns ``(image (H,W,C), alpha (H,W))``."""
+    """Composite per-Gaussian ``features`` (N, C); returns ``(image (H,W,C), alpha (H,W))``;
+    ``native``: the C++ compositor on a CPU where it builds (``native.py``), else torch's."""
     if background is None:
         background = features.new_zeros(features.shape[1])
     bins = _bin(proj, opacities, width, height, tile_size, chunk_pixels)
-    out, t_final = _Composite.apply(
+    composite = compositor(features, _Composite) if native else _Composite
+    out, t_final = composite.apply(
         proj.means2d, proj.conics, opacities, features, background, bins, width, height
     )
     return out, 1.0 - t_final
@@ -439,10 +445,9 @@ def render(
     tile_size: int = TILE_SIZE,
     backend: str = "auto",
 ) -> RenderOutput:
-    """Render N Gaussians; ``backend`` "auto" uses gsplat for CUDA tensors where installed.
-
-    ``rgb`` includes the background where alpha < 1; ``depth`` is the expected depth of the
-    composited Gaussians (normalized by alpha).
+    """Render N Gaussians; ``backend`` "auto": gsplat for CUDA tensors where installed, the C++
+    compositor on a CPU where it builds; "torch": the pure-torch compositor. ``rgb`` includes the
+    background where alpha < 1; ``depth`` is the composited Gaussians' depth (normalized by alpha).
     """
     if background is None:
         background = colours.new_zeros(3)
@@ -454,7 +459,8 @@ def render(
     proj = project_gaussians(means, quats, scales, viewmat, K, width, height, near=near)
     features = torch.cat([colours, proj.depths[:, None]], dim=1)
     bg = torch.cat([background, background.new_zeros(1)])
-    out, alpha = rasterize(proj, features, opacities, width, height, bg, tile_size)
+    native = backend != "torch"
+    out, alpha = rasterize(proj, features, opacities, width, height, bg, tile_size, native=native)
     return _finish(out[..., :3], out[..., 3], alpha)
 
 
@@ -465,18 +471,9 @@ def _finish(rgb: Tensor, depth_sum: Tensor, alpha: Tensor) -> RenderOutput:
 
 
 def _render_gsplat(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    colours: Tensor,
-    viewmat: Tensor,
-    K: Tensor,  # noqa: N803
-    width: int,
-    height: int,
-    background: Tensor,
-    near: float,
-) -> RenderOutput:
+    means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colours: Tensor,
+    viewmat: Tensor, K: Tensor, width: int, height: int, background: Tensor, near: float,  # noqa: N803
+) -> RenderOutput:  # fmt: skip
     import gsplat
 
     colors, alphas, _ = gsplat.rasterization(
