@@ -169,6 +169,7 @@ def test_wheel_holds_configs_factors_weights_and_runs(tmp_path: Path) -> None:
     for file in (ROOT / "factors").glob("*.py"):
         assert f"mgslam/factors/{file.name}" in names
     assert not any(n.startswith(("configs/", "factors/")) for n in names)
+    assert "mgslam/mapping/composite.cpp" in names  # the C++ compositor's source, built on use
     # the weights the package loads by default (a stand-in where the checkout ships none)
     for file in weights.glob("*.pt"):
         assert file.relative_to(src).as_posix() in names
