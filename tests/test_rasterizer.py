@@ -182,3 +182,17 @@ def test_native_compositor_can_be_turned_off(monkeypatch: pytest.MonkeyPatch) ->
     scene = {k: v.float() for k, v in _scene().items()}
     out, _ = _run(render, scene)  # the torch compositor, unchanged
     torch.testing.assert_close(out.rgb, _run(render, scene, backend="torch")[0].rgb)
+
+
+def test_native_tile_lists_match_the_torch_sort(native_module) -> None:
+    from mgslam.mapping.rasterizer import _bin
+
+    scene = {k: v.float() for k, v in _scene(n=300, seed=3).items()}
+    view, K = _camera(torch.float32)  # noqa: N806
+    proj = project_gaussians(scene["means"], scene["quats"], scene["scales"], view, K, W, H)
+    for tile in (4, 8):
+        fast = _bin(proj, scene["opacities"], W, H, tile, 1 << 12, native=True)
+        slow = _bin(proj, scene["opacities"], W, H, tile, 1 << 12, native=False)
+        assert len(slow.gauss) > 300
+        for name in ("gauss", "start", "count"):
+            assert torch.equal(getattr(fast, name), getattr(slow, name)), name

@@ -213,10 +213,47 @@ std::vector<torch::Tensor> composite_backward(torch::Tensor means2d, torch::Tens
           total.select(1, 5).contiguous(), total.slice(1, 6, stride).contiguous()};
 }
 
+// each tile's list of Gaussians in ``order`` (front to back): Gaussian g covers the tiles
+// x0[g] .. x0[g] + nx[g] - 1 by y0[g] .. y0[g] + ny[g] - 1; returns (gauss, start, count),
+// what rasterizer._bin's sort computes, by counting
+std::vector<torch::Tensor> tile_lists(torch::Tensor order, torch::Tensor x0, torch::Tensor y0,
+                                      torch::Tensor nx, torch::Tensor ny, int64_t tiles_x,
+                                      int64_t n_tiles) {
+  const int64_t n = order.size(0);
+  const int64_t* ord = order.data_ptr<int64_t>();
+  const int64_t *gx = x0.data_ptr<int64_t>(), *gy = y0.data_ptr<int64_t>();
+  const int64_t *gnx = nx.data_ptr<int64_t>(), *gny = ny.data_ptr<int64_t>();
+  auto count = torch::zeros({n_tiles}, order.options());
+  int64_t* cnt = count.data_ptr<int64_t>();
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t g = ord[i];
+    for (int64_t ty = gy[g]; ty < gy[g] + gny[g]; ++ty)
+      for (int64_t tx = gx[g]; tx < gx[g] + gnx[g]; ++tx) ++cnt[ty * tiles_x + tx];
+  }
+  auto start = torch::empty({n_tiles}, order.options());
+  int64_t* st = start.data_ptr<int64_t>();
+  int64_t total = 0;
+  for (int64_t t = 0; t < n_tiles; ++t) {
+    st[t] = total;
+    total += cnt[t];
+  }
+  auto gauss = torch::empty({total}, order.options());
+  int64_t* out = gauss.data_ptr<int64_t>();
+  std::vector<int64_t> fill(st, st + n_tiles);
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t g = ord[i];
+    for (int64_t ty = gy[g]; ty < gy[g] + gny[g]; ++ty)
+      for (int64_t tx = gx[g]; tx < gx[g] + gnx[g]; ++tx) out[fill[ty * tiles_x + tx]++] = g;
+  }
+  return {gauss, start, count};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   // without the GIL: the tracker's thread runs on while the mapper's thread composites
   m.def("forward", &composite_forward, "composite binned Gaussians (CPU)",
         py::call_guard<py::gil_scoped_release>());
   m.def("backward", &composite_backward, "gradients of composite_forward (CPU)",
+        py::call_guard<py::gil_scoped_release>());
+  m.def("tile_lists", &tile_lists, "per-tile Gaussian lists in depth order",
         py::call_guard<py::gil_scoped_release>());
 }

@@ -85,6 +85,17 @@ def compositor(features: Tensor, fallback: Any) -> Any:
     return NativeComposite if cpu and load() is not None else fallback
 
 
+def tile_lists(
+    order: Tensor, x0: Tensor, y0: Tensor, nx: Tensor, ny: Tensor, tiles_x: int, n_tiles: int
+) -> tuple[Tensor, Tensor, Tensor] | None:
+    """Each tile's Gaussians in ``order`` (``rasterizer._bin``'s sort, by counting) as (gauss,
+    start, count), for CPU tensors where the module builds; else None."""
+    if order.device.type != "cpu" or load() is None:
+        return None
+    args = [t.long().contiguous() for t in (order, x0, y0, nx, ny)]
+    return tuple(load().tile_lists(*args, tiles_x, n_tiles))
+
+
 class NativeComposite(torch.autograd.Function):
     """``rasterizer._Composite`` computed by the C++ module (CPU float32 tensors); the same
     inputs: means2d, conics, opacities, features, background, bins, width, height."""

@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor
 
-from mgslam.mapping.native import compositor
+from mgslam.mapping.native import compositor, tile_lists
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -144,6 +144,7 @@ def _bin(
     height: int,
     tile_size: int,
     chunk_pixels: int,
+    native: bool = True,
 ) -> _Bins:
     """Assign Gaussians to the tiles their alpha >= 1/255 footprint can touch."""
     ts = tile_size
@@ -169,20 +170,21 @@ def _bin(
         y0, y1 = torch.div(y0, ts, rounding_mode="floor"), torch.div(y1, ts, rounding_mode="floor")
         nx = torch.where(keep, x1 - x0 + 1, torch.zeros_like(x0)).long()
         ny = torch.where(keep, y1 - y0 + 1, torch.zeros_like(y0)).long()
-        counts = nx * ny
         order = torch.argsort(proj.depths.detach(), stable=True)
-        counts_o = counts[order]
-        total = int(counts_o.sum())
-        gauss = torch.repeat_interleave(order, counts_o)
-        first = torch.cumsum(counts_o, 0) - counts_o
-        k = torch.arange(total, device=order.device) - torch.repeat_interleave(first, counts_o)
-        nxg = nx[gauss]
-        tx = x0[gauss].long() + k % nxg
-        ty = y0[gauss].long() + torch.div(k, nxg, rounding_mode="floor")
-        tile, perm = torch.sort(ty * tiles_x + tx, stable=True)  # stable: depth order kept
-        gauss = gauss[perm]
-        count = torch.bincount(tile, minlength=n_tiles)
-        start = torch.cumsum(count, 0) - count
+        lists = tile_lists(order, x0, y0, nx, ny, tiles_x, n_tiles) if native else None
+        if lists is None:
+            counts_o = (nx * ny)[order]
+            gauss = torch.repeat_interleave(order, counts_o)
+            first = torch.cumsum(counts_o, 0) - counts_o
+            k = torch.arange(len(gauss), device=order.device) - first.repeat_interleave(counts_o)
+            nxg = nx[gauss]
+            tx = x0[gauss].long() + k % nxg
+            ty = y0[gauss].long() + torch.div(k, nxg, rounding_mode="floor")
+            tile, perm = torch.sort(ty * tiles_x + tx, stable=True)  # stable: depth order kept
+            gauss = gauss[perm]
+            count = torch.bincount(tile, minlength=n_tiles)
+            lists = gauss, torch.cumsum(count, 0) - count, count
+        gauss, start, count = lists
     chunks = _chunks(count, max(1, chunk_pixels // (ts * ts)))
     return _Bins(gauss, start, count, chunks, tiles_x, tiles_y, ts)
 
@@ -410,7 +412,7 @@ def rasterize(
     ``native``: the C++ compositor on a CPU where it builds (``native.py``), else torch's."""
     if background is None:
         background = features.new_zeros(features.shape[1])
-    bins = _bin(proj, opacities, width, height, tile_size, chunk_pixels)
+    bins = _bin(proj, opacities, width, height, tile_size, chunk_pixels, native)
     composite = compositor(features, _Composite) if native else _Composite
     out, t_final = composite.apply(
         proj.means2d, proj.conics, opacities, features, background, bins, width, height
