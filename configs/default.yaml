@@ -93,7 +93,9 @@ mapping:
   train_downscale: 4        # window training renders at 1/k resolution (CPU time)
   final_seconds: 28.0       # final refinement budget in seconds (0: final_iterations steps)
   final_downscale: 2        # coarse phase of the final refinement at 1/k resolution ...
-  final_fine_fraction: 0.0  # ... then this last fraction of the budget at full resolution
+  final_fine_fraction: 0.2  # ... then this last fraction of the budget at full resolution (on
+                            # the C++ compositor, dense, 150 frames: 25.46 / 25.48 dB against
+                            # 25.16 / 24.67 with 0, back to back)
   final_lr_start: 2.0       # the final refinement's learning rates decay exponentially from
   final_lr_end: 0.5         # ... these multiples of the lr_* above (built-in loop, 150 frames,
                             # 150 steps: +0.8 dB non-keyframe PSNR against constant rates)
