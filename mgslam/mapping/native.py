@@ -1,7 +1,8 @@
 """The C++ compositor (``composite.cpp``): the torch compositor's sums, a pixel at a time.
 
 Compiled on first use by torch's extension loader (g++ and ninja; cached under
-``~/.cache/torch_extensions``, rebuilt when the source changes; ``tools/setup.sh`` builds it).
+``~/.cache/torch_extensions``, one folder per source, flags and virtual environment;
+``tools/setup.sh`` builds it).
 Where it cannot be built, or with ``MGSLAM_NATIVE=0``, rendering on a CPU keeps the pure-torch
 compositor (the reference the tests compare it with), several times slower.
 
@@ -10,6 +11,7 @@ compositor (the reference the tests compare it with), several times slower.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
@@ -56,21 +58,33 @@ def _cpu_flags() -> tuple[str, list[str]]:
     return ("_avx2", ["-mavx2", "-mfma"]) if {"avx2", "fma"} <= words else ("", [])
 
 
+def _build_directory(cflags: list[str]) -> Path:
+    """One build folder per source, flags and environment (whose torch headers it compiles
+    against), so that two checkouts or virtual environments do not rebuild each other's."""
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions"
+    key = hashlib.sha1(SOURCE.read_bytes() + " ".join([*cflags, sys.prefix]).encode())
+    return Path(root) / f"mgslam_composite_{key.hexdigest()[:12]}"
+
+
 def _build() -> tuple[Any | None, str | None]:
     if os.environ.get("MGSLAM_NATIVE", "1") == "0":
         return None, "MGSLAM_NATIVE=0"
     if shutil.which("ninja") is None:  # pip's ninja lies beside this interpreter
         os.environ["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"
     suffix, flags = _cpu_flags()
+    # -ffast-math: vectorized exp; the sums match the torch compositor's to ~1e-6
+    cflags = ["-O3", "-fopenmp", "-ffast-math", *flags]
     try:
         from torch.utils.cpp_extension import load as load_extension
 
+        build = _build_directory(cflags)
+        build.mkdir(parents=True, exist_ok=True)
         module = load_extension(
             "mgslam_composite" + suffix,
             [str(SOURCE)],
-            # -ffast-math: vectorized exp; the sums match the torch compositor's to ~1e-6
-            extra_cflags=["-O3", "-fopenmp", "-ffast-math", *flags],
+            extra_cflags=cflags,
             extra_ldflags=["-fopenmp"],
+            build_directory=str(build),
             verbose=False,
         )
     except Exception as exc:  # no compiler, no ninja, a build error: keep the torch path
