@@ -1,6 +1,7 @@
 // Front-to-back alpha compositing of binned 2D Gaussians on the CPU: the same sums as the torch
 // compositor of rasterizer.py (alpha = min(0.99, o exp(-power)), contributions below 1/255
-// skipped, no early termination), one pixel at a time instead of padded blocks.
+// skipped, no early termination), a tile at a time (its pixels the vectorized inner loop)
+// instead of padded blocks.
 //
 // Per Gaussian: means2d (N, 2) pixel coordinates, conics (N, 3) (a, b, c) with
 // power = a dx^2 / 2 + b dx dy + c dy^2 / 2, opacities (N), features (N, C).

@@ -1,4 +1,4 @@
-"""The C++ compositor (``composite.cpp``): the torch compositor's sums, a pixel at a time.
+"""The C++ compositor (``composite.cpp``): the torch compositor's sums, a tile at a time.
 
 Compiled on first use by torch's extension loader (g++ and ninja; cached under
 ``~/.cache/torch_extensions``, one folder per source, flags and virtual environment;

@@ -21,7 +21,8 @@ coordinates) and colours are composited with a batched matrix product. Transmitt
 cumulative sum of log(1 - alpha) along K. The backward pass uses 3DGS's suffix sums (again
 cumulative sums) and the transposed matrix products; forward blocks are kept for it up to a
 memory bound and recomputed beyond. No per-Gaussian Python loops. ``native.py``'s C++ compositor
-computes the same sums a pixel at a time (several times faster; the tests compare the two).
+computes the same sums a tile at a time, its pixels vectorized (several times faster; tested
+against this one).
 """
 
 from __future__ import annotations
