@@ -376,13 +376,13 @@ class Mapper:
             file=sys.stderr,
         )
         lr_start = float(self.cfg.get("final_lr_start", 1.0))
-        lr_end = float(self.cfg.get("final_lr_end", 1.0))
+        ratio = float(self.cfg.get("final_lr_end", 1.0)) / lr_start
         done, spent = 0, 0.0
         with torch_threads(self._threads("final_threads")):  # tracking has ended
             for factor, share in phases:
                 if share <= 0:
                     continue
-                ratio = lr_end / lr_start  # this phase's share of the whole budget's decay
+                # this phase's share of the whole budget's exponential decay
                 decay = (lr_start * ratio**spent, lr_start * ratio ** (spent + share))
                 spent += share
                 if seconds > 0:

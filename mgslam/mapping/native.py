@@ -104,10 +104,11 @@ def tile_lists(
 ) -> tuple[Tensor, Tensor, Tensor] | None:
     """Each tile's Gaussians in ``order`` (``rasterizer._bin``'s sort, by counting) as (gauss,
     start, count), for CPU tensors where the module builds; else None."""
-    if order.device.type != "cpu" or load() is None:
+    module = load() if order.device.type == "cpu" else None
+    if module is None:
         return None
     args = [t.long().contiguous() for t in (order, x0, y0, nx, ny)]
-    return tuple(load().tile_lists(*args, tiles_x, n_tiles))
+    return tuple(module.tile_lists(*args, tiles_x, n_tiles))
 
 
 class NativeComposite(torch.autograd.Function):
