@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -84,19 +84,7 @@ def run_slam(
         mapping = finish_map(
             parts.mapper, tracker, out_dir, refine=not run.interrupted, progress=progress
         )
-    trajectory, keyframes = _final_trajectories(tracker, run.rotations)
-    if not tracker.initialized and run.failure is None:
-        print(
-            f"warning: tracking never initialized in {run.processed} frames: the camera did not "
-            f"move enough (median parallax below {config['frontend']['init_min_parallax']} px); "
-            + (
-                "poses are rotation only (from frame-to-frame homographies; the translation is "
-                "unobservable and stays zero)"
-                if len(trajectory)
-                else "no poses written"
-            ),
-            file=sys.stderr,
-        )
+    trajectory, keyframes, run.rotation_only = _final_trajectories(tracker, run.rotations)
     write_tum(out_dir / "trajectory.tum", trajectory)
     write_tum(out_dir / "keyframes.tum", keyframes)
     save_snapshot(out_dir / "graph.npz", tracker)
@@ -110,14 +98,9 @@ def run_slam(
     if parts.closer is not None:
         summary.update(_loop_outputs(parts, out_dir))
     summary["lost_segments"] = _segments(summary["lost_frames"])
-    if tracker.initialized and summary["lost_frames"] and run.failure is None:
-        spans = ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in summary["lost_segments"])
-        print(
-            f"warning: tracking lost in {len(summary['lost_frames'])} frames ({spans}): their "
-            "poses follow the motion model until tracking resumes",
-            file=sys.stderr,
-        )
-    if run.failure is not None:
+    if run.failure is None:
+        _warn_about_tracking(tracker, run, summary, config["frontend"]["init_min_parallax"])
+    else:
         summary["error"] = f"{type(run.failure).__name__}: {run.failure}"
     write_json(out_dir / "summary.json", summary)
     if run.failure is not None:
@@ -125,6 +108,39 @@ def run_slam(
     if run.interrupted:
         raise KeyboardInterrupt
     return RunResult(out_dir, trajectory, keyframes, summary)
+
+
+def _warn_about_tracking(
+    tracker: Tracker, run: _Tracking, summary: dict[str, Any], min_parallax: float
+) -> None:
+    """One line each: tracking never initialized, frames before it posed by rotation, losses."""
+    if not tracker.initialized:
+        print(
+            f"warning: tracking never initialized in {run.processed} frames: the camera did not "
+            f"move enough (median parallax below {min_parallax} px, or a turn of the camera "
+            "explains it); "
+            + (
+                "poses are rotation only (from frame-to-frame homographies; the translation is "
+                "unobservable and stays zero)"
+                if summary["frames_with_pose"]
+                else "no poses written"
+            ),
+            file=sys.stderr,
+        )
+    if tracker.initialized and run.rotation_only:
+        print(
+            f"warning: frames {_spans(run.rotation_only)} came before tracking initialized (too "
+            "little parallax): posed by rotation alone (frame-to-frame homographies), at the "
+            "first keyframe's position",
+            file=sys.stderr,
+        )
+    if tracker.initialized and summary["lost_frames"]:
+        print(
+            f"warning: tracking lost in {len(summary['lost_frames'])} frames "
+            f"({_spans(summary['lost_frames'])}): their poses follow the motion model until "
+            "tracking resumes",
+            file=sys.stderr,
+        )
 
 
 def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
@@ -158,7 +174,8 @@ class _Tracking:
     first_frame_at: float | None = None  # Unix time the first frame was tracked (start-up)
     interrupted: bool = False
     failure: Exception | None = None
-    rotations: RotationOnlyTracker | None = None  # until tracking initializes
+    rotations: RotationOnlyTracker | None = None  # the frames until tracking initializes
+    rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
 
 
 def _track_frames(
@@ -178,11 +195,9 @@ def _track_frames(
             run.read_time += time.perf_counter() - t
             if frame is None:
                 break
-            if run.rotations is not None:  # the poses of a run that never initializes
+            if run.rotations is not None and not tracker.initialized:
                 run.rotations.add(frame.index, frame.timestamp, to_grey(frame.image))
             tracker.process(frame)
-            if tracker.initialized:
-                run.rotations = None
             frames.release()
             run.processed += 1
             if run.processed == 1:
@@ -210,20 +225,49 @@ def _track_frames(
 
 def _final_trajectories(
     tracker: Tracker, rotations: RotationOnlyTracker | None
-) -> tuple[Trajectory, Trajectory]:
-    """Every frame's and the keyframes' finite poses; a run that never initialized has its
-    rotation-only poses and no keyframes.
+) -> tuple[Trajectory, Trajectory, list[int]]:
+    """Every frame's and the keyframes' finite poses, and the frames posed by rotation alone: a
+    run that never initialized has only those and no keyframes; in one that did, the frames
+    before its first keyframe are turned about that keyframe's position.
 
-    Frames whose pose is not finite are dropped and counted as lost.
+    Frames whose pose is not finite are dropped and counted as lost; frames posed by rotation
+    alone are not lost unless no homography gave their rotation.
     """
+    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
     if not tracker.initialized:
-        empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
-        return (empty if rotations is None else rotations.trajectory()), empty
+        if rotations is None:
+            return empty, empty, []
+        return rotations.trajectory(), empty, list(rotations.frames)
     trajectory, keyframes = tracker.trajectory(), tracker.keyframe_trajectory()
     trajectory, not_finite = _finite_poses(trajectory, tracker)
     keyframes = _finite_poses(keyframes)[0]
     tracker.stats.lost.extend(f for f in not_finite if f not in tracker.stats.lost)
-    return trajectory, keyframes
+    early = _before_first_keyframe(tracker, rotations, trajectory)
+    if not len(early):
+        return trajectory, keyframes, []
+    frames = rotations.frames[: len(early)]
+    unmatched = set(rotations.unmatched)
+    tracker.stats.lost[:] = [f for f in tracker.stats.lost if f not in frames or f in unmatched]
+    stamps = np.concatenate([early.timestamps, trajectory.timestamps])
+    order = np.argsort(stamps, kind="stable")
+    poses = np.concatenate([early.poses, trajectory.poses])[order]
+    return Trajectory(stamps[order], poses), keyframes, frames
+
+
+def _before_first_keyframe(
+    tracker: Tracker, rotations: RotationOnlyTracker | None, trajectory: Trajectory
+) -> Trajectory:
+    """Rotation-only poses of the frames before the first segment's first keyframe, at its
+    final pose (none where that frame has no finite pose or nothing came before it)."""
+    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+    first = tracker.stats.segments[0] if tracker.stats.segments else None
+    if rotations is None or first not in rotations.frames:
+        return empty
+    stamp = rotations.stamps[rotations.frames.index(first)]
+    at = np.nonzero(trajectory.timestamps == stamp)[0]
+    if not len(at):
+        return empty
+    return rotations.anchored(first, trajectory.poses[at[0]])
 
 
 def _lost_frames(tracker: Tracker, rotations: RotationOnlyTracker | None) -> list[int]:
@@ -258,6 +302,7 @@ def _summary(
         "frames": run.processed,
         "initialized": tracker.initialized,
         "rotation_only": not tracker.initialized and posed > 0,
+        "rotation_only_frames": run.rotation_only,
         "frames_with_pose": posed,
         "keyframes": keyframes,
         "lost_frames": _lost_frames(tracker, run.rotations),
@@ -363,6 +408,11 @@ def _segments(frames: list[int]) -> list[list[int]]:
         else:
             runs.append([f, f])
     return runs
+
+
+def _spans(frames: list[int]) -> str:
+    """Frame indices as runs: '0-31, 40'."""
+    return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in _segments(frames))
 
 
 def _evaluate(gt: Trajectory, est: Trajectory, out_dir: Path) -> dict[str, Any] | None:

@@ -1,6 +1,7 @@
 """Two-view initialization: patches tracked frame to frame until they show enough parallax, then
 the essential matrix between the first and last frame gives their relative pose and the
-patches' depths (up to scale)."""
+patches' depths (up to scale), unless a pure rotation explains the tracks nearly as well (a pan:
+its essential matrix and depths would be noise)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,12 @@ from mgslam.frontend.locator import solve_pnp
 MIN_POINTS = 30  # tracks, essential-matrix inliers and triangulated points a geometry needs
 TRACKED = 0.2  # confidence below which a track is dropped
 MAX_ERROR_PX = 2.0  # reprojection error of a triangulated point in the last frame
+# A rotation alone must fit the tracks this many times worse than the two-view geometry (median
+# residuals) to initialize. A pure turn fits about 2x worse (the two-view fit absorbs the noise
+# along the epipolar lines): 1.7-3.9x on pans of the synthetic room; translation in a scene with
+# depth far worse: the first pair that initializes, seeds 0-8, fr1/rpy 8.2-13.7x, the KITTI clips
+# 74-156x, synthetic rooms 14-116x.
+MIN_TRANSLATION_EVIDENCE = 5.0
 
 
 @dataclass
@@ -64,7 +71,27 @@ def two_view_geometry(
     ok &= err < MAX_ERROR_PX
     if ok.sum() < MIN_POINTS:
         return None
+    if rotation_residual(p0, p1, K) < MIN_TRANSLATION_EVIDENCE * np.median(err[ok]):
+        return None  # a turn explains the tracks nearly as well: no parallax to triangulate
     return TwoView(t_10, pts, ok)
+
+
+def rotation_residual(p0: np.ndarray, p1: np.ndarray, K: np.ndarray) -> float:
+    """Median distance (px) of pixels ``p1`` from ``p0`` turned by the rotation that best maps
+    the bearings of ``p0`` onto those of ``p1``: the motion that no turn of the camera explains."""
+    k_inv = np.linalg.inv(K)
+    b0 = np.c_[p0, np.ones(len(p0))] @ k_inv.T
+    b1 = np.c_[p1, np.ones(len(p1))] @ k_inv.T
+    b0 /= np.linalg.norm(b0, axis=1, keepdims=True)
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    fit = np.ones(len(p0), dtype=bool)
+    for _ in range(3):  # Kabsch (the R maximizing sum b1 . R b0), then refit without outliers
+        u, _, vt = np.linalg.svd(b1[fit].T @ b0[fit])
+        r = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        turned = (b0 @ r.T) @ K.T
+        residual = np.linalg.norm(turned[:, :2] / turned[:, 2:] - p1, axis=1)
+        fit = residual <= max(3.0 * float(np.median(residual)), 1.0)
+    return float(np.median(residual))
 
 
 class Initializer:

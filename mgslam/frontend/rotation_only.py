@@ -2,7 +2,8 @@
 rotation, which needs none; its translation is unobservable then and stays zero.
 
 A sequence whose camera never moves enough to initialize (a still or panning camera) is posed by
-these rotations alone instead of not at all.
+these rotations alone instead of not at all; where tracking initializes later, the frames before
+its first keyframe are posed by them at that keyframe's position.
 """
 
 from __future__ import annotations
@@ -67,6 +68,15 @@ class RotationOnlyTracker:
         if H is None or inliers is None or int(inliers.sum()) < MIN_MATCHES:
             return None
         return homography_rotation(H, self.K)
+
+    def anchored(self, frame: int, pose: np.ndarray) -> Trajectory:
+        """The poses of the frames before ``frame`` (one given to ``add``) with ``frame`` at
+        ``pose``: each turned by its rotation relative to it, all at its position."""
+        anchor = self.frames.index(frame)
+        relative = np.einsum("ji,njk->nik", self.rotations[anchor], np.stack(self.rotations))
+        poses = np.tile(np.asarray(pose, dtype=np.float64), (anchor, 1, 1))
+        poses[:, :3, :3] = np.einsum("ij,njk->nik", pose[:3, :3], relative[:anchor])
+        return Trajectory(np.asarray(self.stamps[:anchor]), poses)
 
     def trajectory(self) -> Trajectory:
         """The poses: the rotations, every position at the origin."""
