@@ -233,25 +233,28 @@ def _final_trajectories(
     Frames whose pose is not finite are dropped and counted as lost; frames posed by rotation
     alone are not lost unless no homography gave their rotation.
     """
-    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
     if not tracker.initialized:
         if rotations is None:
-            return empty, empty, []
-        return rotations.trajectory(), empty, list(rotations.frames)
+            return _no_poses(), _no_poses(), []
+        return rotations.trajectory(), _no_poses(), list(rotations.frames)
     trajectory, keyframes = tracker.trajectory(), tracker.keyframe_trajectory()
     trajectory, not_finite = _finite_poses(trajectory, tracker)
     keyframes = _finite_poses(keyframes)[0]
     tracker.stats.lost.extend(f for f in not_finite if f not in tracker.stats.lost)
     early = _before_first_keyframe(tracker, rotations, trajectory)
-    if not len(early):
+    if rotations is None or not len(early):
         return trajectory, keyframes, []
     frames = rotations.frames[: len(early)]
-    unmatched = set(rotations.unmatched)
-    tracker.stats.lost[:] = [f for f in tracker.stats.lost if f not in frames or f in unmatched]
+    posed = set(frames) - set(rotations.unmatched)
+    tracker.stats.lost[:] = [f for f in tracker.stats.lost if f not in posed]
     stamps = np.concatenate([early.timestamps, trajectory.timestamps])
     order = np.argsort(stamps, kind="stable")
     poses = np.concatenate([early.poses, trajectory.poses])[order]
     return Trajectory(stamps[order], poses), keyframes, frames
+
+
+def _no_poses() -> Trajectory:
+    return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
 
 
 def _before_first_keyframe(
@@ -259,14 +262,13 @@ def _before_first_keyframe(
 ) -> Trajectory:
     """Rotation-only poses of the frames before the first segment's first keyframe, at its
     final pose (none where that frame has no finite pose or nothing came before it)."""
-    empty = Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
     first = tracker.stats.segments[0] if tracker.stats.segments else None
     if rotations is None or first not in rotations.frames:
-        return empty
+        return _no_poses()
     stamp = rotations.stamps[rotations.frames.index(first)]
     at = np.nonzero(trajectory.timestamps == stamp)[0]
     if not len(at):
-        return empty
+        return _no_poses()
     return rotations.anchored(first, trajectory.poses[at[0]])
 
 
