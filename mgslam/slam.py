@@ -169,12 +169,12 @@ class _Tracking:
     """How the frame loop went: frames tracked, time spent reading, how it ended."""
 
     started: float
+    rotations: RotationOnlyTracker  # the frames until tracking initializes
     processed: int = 0
     read_time: float = 0.0
     first_frame_at: float | None = None  # Unix time the first frame was tracked (start-up)
     interrupted: bool = False
     failure: Exception | None = None
-    rotations: RotationOnlyTracker | None = None  # the frames until tracking initializes
     rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
 
 
@@ -195,7 +195,7 @@ def _track_frames(
             run.read_time += time.perf_counter() - t
             if frame is None:
                 break
-            if run.rotations is not None and not tracker.initialized:
+            if not tracker.initialized:
                 run.rotations.add(frame.index, frame.timestamp, to_grey(frame.image))
             tracker.process(frame)
             frames.release()
@@ -224,7 +224,7 @@ def _track_frames(
 
 
 def _final_trajectories(
-    tracker: Tracker, rotations: RotationOnlyTracker | None
+    tracker: Tracker, rotations: RotationOnlyTracker
 ) -> tuple[Trajectory, Trajectory, list[int]]:
     """Every frame's and the keyframes' finite poses, and the frames posed by rotation alone: a
     run that never initialized has only those and no keyframes; in one that did, the frames
@@ -234,15 +234,13 @@ def _final_trajectories(
     alone are not lost unless no homography gave their rotation.
     """
     if not tracker.initialized:
-        if rotations is None:
-            return _no_poses(), _no_poses(), []
         return rotations.trajectory(), _no_poses(), list(rotations.frames)
     trajectory, keyframes = tracker.trajectory(), tracker.keyframe_trajectory()
     trajectory, not_finite = _finite_poses(trajectory, tracker)
     keyframes = _finite_poses(keyframes)[0]
     tracker.stats.lost.extend(f for f in not_finite if f not in tracker.stats.lost)
     early = _before_first_keyframe(tracker, rotations, trajectory)
-    if rotations is None or not len(early):
+    if not len(early):
         return trajectory, keyframes, []
     frames = rotations.frames[: len(early)]
     posed = set(frames) - set(rotations.unmatched)
@@ -258,12 +256,12 @@ def _no_poses() -> Trajectory:
 
 
 def _before_first_keyframe(
-    tracker: Tracker, rotations: RotationOnlyTracker | None, trajectory: Trajectory
+    tracker: Tracker, rotations: RotationOnlyTracker, trajectory: Trajectory
 ) -> Trajectory:
     """Rotation-only poses of the frames before the first segment's first keyframe, at its
     final pose (none where that frame has no finite pose or nothing came before it)."""
-    first = tracker.stats.segments[0] if tracker.stats.segments else None
-    if rotations is None or first not in rotations.frames:
+    first = tracker.stats.segments[0]
+    if first not in rotations.frames:
         return _no_poses()
     stamp = rotations.stamps[rotations.frames.index(first)]
     at = np.nonzero(trajectory.timestamps == stamp)[0]
@@ -272,12 +270,12 @@ def _before_first_keyframe(
     return rotations.anchored(first, trajectory.poses[at[0]])
 
 
-def _lost_frames(tracker: Tracker, rotations: RotationOnlyTracker | None) -> list[int]:
+def _lost_frames(tracker: Tracker, rotations: RotationOnlyTracker) -> list[int]:
     """Frames without a tracked pose: those the tracker lost; before any initialization every
     frame, or (rotation-only poses) those whose rotation came from no homography."""
     if tracker.initialized:
         return tracker.stats.lost
-    if rotations is not None and rotations.frames:
+    if rotations.frames:
         return list(rotations.unmatched)
     return sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records})
 
