@@ -84,3 +84,14 @@ def rotation_angle(r: np.ndarray) -> np.ndarray:
     """Rotation angles in radians of rotations (..., 3, 3)."""
     tr = np.trace(r, axis1=-2, axis2=-1)
     return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """The rotation nearest to the 3x3 matrix ``m`` (Frobenius norm): ``U V^T`` of its SVD, the
+    last singular direction flipped where that would be a reflection. For ``m = sum b1 b0^T``
+    it is the Kabsch rotation taking the directions b0 onto b1."""
+    u, _, vt = np.linalg.svd(m)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        r = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    return r

@@ -13,8 +13,9 @@ from mgslam.config import load_config
 from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, render_view, synthetic_intrinsics
+from mgslam.frontend.initializer import rotation_residual
 from mgslam.frontend.rotation_only import RotationOnlyTracker, homography_rotation
-from mgslam.geometry import make_pose, rotation_angle
+from mgslam.geometry import make_pose, nearest_rotation, rotation_angle
 from mgslam.slam import RunResult, run_slam
 from mgslam.trajectory import Trajectory
 
@@ -30,6 +31,31 @@ def test_homography_rotation_inverts_the_infinite_homography() -> None:
 
 LOOKS_ALONG_X = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]).T
 CENTRE = np.array([0.0, 0.0, 1.4])
+
+
+def test_nearest_rotation_is_proper_and_keeps_a_rotation() -> None:
+    r = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    np.testing.assert_allclose(nearest_rotation(2.5 * r), r, atol=1e-12)
+    flipped = nearest_rotation(r @ np.diag([1.0, 1.0, -1.0]))  # a reflection: nearest proper one
+    assert np.isclose(np.linalg.det(flipped), 1.0)
+    np.testing.assert_allclose(flipped @ flipped.T, np.eye(3), atol=1e-12)
+
+
+def test_rotation_residual_is_zero_for_a_turn_and_the_parallax_otherwise() -> None:
+    K = synthetic_intrinsics(320, 240).K
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-1, 1, (60, 2)), rng.uniform(1.0, 4.0, 60)]  # camera 0
+    turn = Rotation.from_rotvec([0.02, -0.05, 0.01]).as_matrix()
+
+    def pixels(p: np.ndarray) -> np.ndarray:
+        q = p @ K.T
+        return q[:, :2] / q[:, 2:]
+
+    p0 = pixels(points)
+    assert rotation_residual(p0, pixels(points @ turn.T), K) < 1e-9
+    sideways = rotation_residual(p0, pixels(points @ turn.T + [0.1, 0.0, 0.0]), K)
+    print(f"10 cm sideways: {sideways:.2f} px not explained by a turn")
+    assert sideways > 2.0
 
 
 def _rendered(poses: list[np.ndarray], name: str, width: int, height: int) -> FrameList:

@@ -13,6 +13,7 @@ import numpy as np
 from mgslam.data.frame import Frame
 from mgslam.frontend.flow import LKFlow
 from mgslam.frontend.locator import solve_pnp
+from mgslam.geometry import nearest_rotation
 
 MIN_POINTS = 30  # tracks, essential-matrix inliers and triangulated points a geometry needs
 TRACKED = 0.2  # confidence below which a track is dropped
@@ -86,8 +87,7 @@ def rotation_residual(p0: np.ndarray, p1: np.ndarray, K: np.ndarray) -> float:
     b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
     fit = np.ones(len(p0), dtype=bool)
     for _ in range(3):  # Kabsch (the R maximizing sum b1 . R b0), then refit without outliers
-        u, _, vt = np.linalg.svd(b1[fit].T @ b0[fit])
-        r = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        r = nearest_rotation(b1[fit].T @ b0[fit])
         turned = (b0 @ r.T) @ K.T
         residual = np.linalg.norm(turned[:, :2] / turned[:, 2:] - p1, axis=1)
         fit = residual <= max(3.0 * float(np.median(residual)), 1.0)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from mgslam.frontend.lk import lk_align
+from mgslam.geometry import nearest_rotation
 from mgslam.trajectory import Trajectory
 
 MIN_MATCHES = 30  # tracked corners (and homography inliers) a frame pair needs
@@ -22,11 +23,7 @@ def homography_rotation(H: np.ndarray, K: np.ndarray) -> np.ndarray:
     """The rotation nearest to ``K^-1 H K``, where ``H`` maps pixels of frame 0 to frame 1: the
     ``R_10`` that takes camera-0 coordinates to camera-1 coordinates."""
     m = np.linalg.inv(K) @ H @ K
-    u, _, vt = np.linalg.svd(m / np.cbrt(np.linalg.det(m)))
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        r = u @ np.diag([1.0, 1.0, -1.0]) @ vt
-    return r
+    return nearest_rotation(m / np.cbrt(np.linalg.det(m)))
 
 
 class RotationOnlyTracker:
