@@ -1,10 +1,12 @@
-"""``mgslam graph``: inspect a run's factor-graph snapshot (summary, dot, plot, residuals)."""
+"""``mgslam graph``: inspect a run's factor-graph snapshot (summary, dot, plot, residuals, flow
+errors against ground truth)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +85,31 @@ def register(subparsers: Any) -> None:
     )
     p.set_defaults(func=_residuals)
 
+    p = actions.add_parser(
+        "flow-errors",
+        help="each edge's flow against the ground truth's epipolar lines, by the edge's weight",
+        description="The Sampson distance of every edge's measured target from the epipolar "
+        "line that the ground-truth poses of its two frames give (no depth needed: an error of "
+        "the flow itself), overall and binned by the edge's weight in the factors, with the rank "
+        "correlation of weight and error.",
+    )
+    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    p.add_argument(
+        "--gt",
+        metavar="FILE",
+        help="ground-truth trajectory (TUM, EuRoC csv or KITTI; default: the ground truth of the "
+        "sequence the run read, from its summary.json)",
+    )
+    p.add_argument(
+        "--max-diff",
+        type=_positive,
+        default=0.02,
+        metavar="S",
+        help="largest time difference in seconds between a frame and its ground-truth pose",
+    )
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_flow_errors)
+
 
 def _load(args: argparse.Namespace):
     from mgslam.inspect.graph import GraphSnapshot
@@ -94,11 +121,16 @@ def _summary(args: argparse.Namespace) -> int:
     from mgslam.inspect.summary import format_summary, graph_summary
 
     summary = graph_summary(_load(args), worst=max(args.worst, 0))
-    if args.json:
-        json.dump(summary, sys.stdout, indent=2)
+    return _emit(summary, args.json, format_summary)
+
+
+def _emit(figures: dict, as_json: bool, text: Callable[[dict], str]) -> int:
+    """Print ``figures`` as JSON or as ``text`` formats them."""
+    if as_json:
+        json.dump(figures, sys.stdout, indent=2)
         sys.stdout.write("\n")
     else:
-        print(format_summary(summary))
+        print(text(figures))
     return 0
 
 
@@ -124,3 +156,40 @@ def _residuals(args: argparse.Namespace) -> int:
     count = draw_residuals(_load(args), args.frame, Path(args.out), args.scale)
     print(f"wrote {args.out} ({count} edges)")
     return 0
+
+
+def _run_ground_truth(run: Path):
+    """The ground truth of the sequence a run folder's summary.json names."""
+    from mgslam.data.detect import open_sequence
+    from mgslam.errors import MgslamError
+
+    folder = run.parent if run.suffix == ".npz" else run
+    summary = folder / "summary.json"
+    try:
+        source = json.loads(summary.read_text())["input"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise MgslamError(
+            "no readable summary.json to find the ground truth; pass --gt FILE", summary
+        ) from None
+    if not source.get("path") or not Path(source["path"]).exists():
+        where = f" {source['path']}" if source.get("path") else ""
+        raise MgslamError(f"the run's input{where} is not there to reopen; pass --gt FILE", summary)
+    reader = open_sequence(source["path"], kind=source.get("kind"), gt=source.get("gt"))
+    gt = reader.ground_truth()
+    if gt is None:
+        raise MgslamError(f"{source['path']} has no ground truth; pass --gt FILE", summary)
+    return gt
+
+
+def _flow_errors(args: argparse.Namespace) -> int:
+    from mgslam.inspect.flow_errors import (
+        edge_flow_errors,
+        flow_error_report,
+        format_flow_error_report,
+    )
+    from mgslam.trajectory import read_trajectory
+
+    snap = _load(args)
+    gt = read_trajectory(args.gt) if args.gt else _run_ground_truth(Path(args.run))
+    report = flow_error_report(edge_flow_errors(snap, gt, args.max_diff))
+    return _emit(report, args.json, format_flow_error_report)
