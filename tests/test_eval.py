@@ -14,7 +14,7 @@ from shared_data import SHARED_DATA
 
 from mgslam.errors import MgslamError
 from mgslam.eval.align import align, umeyama
-from mgslam.eval.associate import associate, nearest_stamps
+from mgslam.eval.associate import associate, interpolated_poses, nearest_stamps
 from mgslam.eval.metrics import (
     ate,
     evaluate,
@@ -100,6 +100,32 @@ def test_associate_without_matches_names_both_files() -> None:
         associate(gt, est)
     with pytest.raises(MgslamError, match="max_diff"):
         associate(gt, est, max_diff=-1.0)
+
+
+def test_interpolated_poses_follow_a_steady_turn_between_samples() -> None:
+    # 100 Hz samples of a camera turning at 40 degrees/s about a tilted axis while moving along x
+    axis = np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1])
+    rate = np.radians(40.0)
+
+    def pose(t: float) -> np.ndarray:
+        return make_pose(Rotation.from_rotvec(axis * rate * t).as_matrix(), [0.3 * t, 0, 0])
+
+    times = np.arange(0, 1, 0.01)
+    gt = Trajectory(times, np.stack([pose(t) for t in times]))
+    stamps = np.array([0.1234, 0.5555, 0.9905, 2.0])
+    kept, poses = interpolated_poses(gt, stamps, max_diff=0.02)
+    assert kept.tolist() == [0, 1, 2]  # 2.0 s has no sample near it
+    for i, p in zip(kept, poses, strict=True):
+        truth = pose(stamps[i])
+        turn = Rotation.from_matrix(truth[:3, :3].T @ p[:3, :3]).magnitude()
+        if stamps[i] < times[-1]:  # between two samples: exact for a steady turn
+            assert turn < 1e-9 and np.allclose(p[:3, 3], truth[:3, 3])
+        else:  # after the last sample: its nearest pose, 0.5 ms of the turn away
+            assert abs(np.degrees(turn) - 40.0 * (stamps[i] - times[-1])) < 1e-9
+    # the nearest sample of 0.1234 s is 3.4 ms away: 0.136 degrees of the turn
+    _, nearest = nearest_stamps(stamps[:1], times, 0.02)
+    off = Rotation.from_matrix(pose(stamps[0])[:3, :3].T @ gt.poses[nearest[0], :3, :3])
+    assert abs(np.degrees(off.magnitude()) - 0.136) < 1e-3
 
 
 # --- alignment ---------------------------------------------------------------------------

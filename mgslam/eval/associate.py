@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mgslam.errors import MgslamError
 from mgslam.trajectory import Trajectory
@@ -81,3 +82,41 @@ def associate(
             f"({len(gt)} ground-truth and {len(est)} estimated poses)"
         )
     return gt_idx, est_idx
+
+
+def interpolated_poses(
+    trajectory: Trajectory, stamps: np.ndarray, max_diff: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The poses of ``trajectory`` at the times ``stamps``: between the two poses around a stamp
+    (rotation along the geodesic, position linearly) where both lie within ``max_diff`` seconds
+    of it, else the nearest pose within ``max_diff``. Returns ``(i, poses)``: ``stamps[i]`` got
+    ``poses`` (k, 4, 4); stamps with no pose that near are left out.
+
+    Nearest-stamp association is what ATE uses (positions change little in a few ms); relative
+    rotations between frames need the interpolation: at 40 degrees/s, the 5 ms to a 100 Hz
+    ground truth's nearest pose turn a 525 px camera by 1.8 px.
+    """
+    stamps = np.asarray(stamps, dtype=np.float64)
+    order = np.argsort(trajectory.timestamps, kind="stable")
+    times, poses = trajectory.timestamps[order], trajectory.poses[order]
+    kept, nearest = nearest_stamps(stamps, times, max_diff)
+    out = poses[nearest].copy()
+    at = stamps[kept]
+    after = np.minimum(np.searchsorted(times, at, side="right"), len(times) - 1)
+    before = np.maximum(after - 1, 0)
+    gap = times[after] - times[before]
+    between = (
+        (times[before] <= at)
+        & (at < times[after])
+        & (at - times[before] <= max_diff)
+        & (times[after] - at <= max_diff)
+        & (gap > 0)
+    )
+    if between.any():
+        b, a = before[between], after[between]
+        share = ((at[between] - times[b]) / gap[between])[:, None]
+        r0, r1 = poses[b, :3, :3], poses[a, :3, :3]
+        turn = Rotation.from_matrix(np.swapaxes(r0, 1, 2) @ r1).as_rotvec()
+        out[between, :3, :3] = r0 @ Rotation.from_rotvec(share * turn).as_matrix()
+        out[between, :3, 3] = (1 - share) * poses[b, :3, 3] + share * poses[a, :3, 3]
+    return kept, out

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from mgslam.errors import MgslamError
-from mgslam.eval.associate import nearest_stamps
+from mgslam.eval.associate import interpolated_poses
 from mgslam.eval.epipolar import sampson_distances
 from mgslam.inspect.graph import GraphSnapshot
 from mgslam.trajectory import Trajectory
@@ -38,12 +38,11 @@ class EdgeFlowErrors:
 
 def edge_flow_errors(snap: GraphSnapshot, gt: Trajectory, max_diff: float = 0.02) -> EdgeFlowErrors:
     """The Sampson distance of every edge's measured target under the ground-truth poses of its
-    frames (matched by timestamp within ``max_diff`` seconds)."""
+    frames (interpolated at their timestamps, from poses within ``max_diff`` seconds)."""
     frames = np.concatenate([snap.frames, snap.dropped_frames])
     stamps = np.concatenate([snap.timestamps, snap.arrays["dropped_timestamp"]])
-    order = np.argsort(gt.timestamps, kind="stable")
-    mine, theirs = nearest_stamps(stamps, gt.timestamps[order], max_diff)
-    pose_of = {int(frames[i]): gt.poses[order[j]] for i, j in zip(mine, theirs, strict=True)}
+    mine, poses = interpolated_poses(gt, stamps, max_diff)
+    pose_of = {int(frames[i]): pose for i, pose in zip(mine, poses, strict=True)}
     hosts, targets = snap.edge_host, snap.edge_target
     posed = np.fromiter(pose_of, dtype=np.int64, count=len(pose_of))
     known = np.isin(hosts, posed) & np.isin(targets, posed)
