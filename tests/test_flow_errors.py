@@ -5,22 +5,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from mgslam.cli.main import main
 from mgslam.data.synthetic import camera_path
-from mgslam.eval.epipolar import sampson_distances
-from mgslam.inspect.flow_errors import edge_flow_errors, flow_error_report
+from mgslam.errors import MgslamError
+from mgslam.eval.epipolar import fundamental_matrices, sampson_distances
+from mgslam.inspect.flow_errors import EdgeFlowErrors, edge_flow_errors, flow_error_report
 from mgslam.inspect.graph import GraphSnapshot
 from mgslam.trajectory import Trajectory, write_tum
 
 K = np.array([[400.0, 0.0, 320.0], [0.0, 410.0, 240.0], [0.0, 0.0, 1.0]])
 
 
-def _pose(axis: np.ndarray, angle: float, centre: np.ndarray) -> np.ndarray:
-    import cv2
-
+def _pose(axis: list[float], angle: float, centre: list[float]) -> np.ndarray:
     m = np.eye(4)
     m[:3, :3] = cv2.Rodrigues(np.asarray(axis, float) * angle)[0]
     m[:3, 3] = centre
@@ -48,8 +48,6 @@ def test_exact_matches_lie_on_their_epipolar_lines() -> None:
 
 def test_sampson_distance_measures_the_offset_from_the_epipolar_line() -> None:
     hosts, targets, (p1, p2) = _views(np.random.default_rng(1))
-    from mgslam.eval.epipolar import fundamental_matrices
-
     f, _ = fundamental_matrices(K, hosts, targets)
     line = np.einsum("nij,nj->ni", f, np.c_[p1, np.ones(len(p1))])[:, :2]
     normal = line / np.linalg.norm(line, axis=1, keepdims=True)
@@ -83,6 +81,10 @@ def test_flow_errors_of_a_synthetic_run(synthetic_run_dir: Path) -> None:
     # and 11.6 px against the reversed path below)
     assert report["matched"]["median_px"] < 0.3
     assert sum(b["edges"] for b in report["bins"]) == report["matched"]["edges"]
+    # a ground truth that never moves has no epipolar geometry: one error that says so
+    still = Trajectory(gt.timestamps, np.stack([np.eye(4)] * len(gt)))
+    with pytest.raises(MgslamError, match="no epipolar geometry"):
+        edge_flow_errors(snap, still)
     # a camera path that is not the run's gives large errors
     wrong = Trajectory(gt.timestamps, gt.poses[::-1].copy())
     assert flow_error_report(edge_flow_errors(snap, wrong))["matched"]["median_px"] > 5.0
@@ -114,9 +116,6 @@ def test_flow_errors_without_ground_truth_says_what_to_pass(
     assert len(err) == 1 and "--gt FILE" in err[0]
 
 
-@pytest.mark.parametrize("weights", [np.array([1.0, 1.0, 1.0])])
-def test_report_without_weight_spread_has_no_rank_correlation(weights: np.ndarray) -> None:
-    from mgslam.inspect.flow_errors import EdgeFlowErrors
-
-    report = flow_error_report(EdgeFlowErrors(weights, np.array([0.1, 0.5, 2.0]), 3))
+def test_report_without_weight_spread_has_no_rank_correlation() -> None:
+    report = flow_error_report(EdgeFlowErrors(np.ones(3), np.array([0.1, 0.5, 2.0]), 3))
     assert report["spearman"] is None and report["matched"]["edges"] == 3

@@ -62,6 +62,10 @@ def edge_flow_errors(snap: GraphSnapshot, gt: Trajectory, max_diff: float = 0.02
         snap.edge_flow[known],
     )
     finite = np.isfinite(errors)
+    if not finite.any():
+        raise MgslamError(
+            "no edge's two frames lie apart in the ground truth (no epipolar geometry)"
+        )
     return EdgeFlowErrors(snap.edge_weight[known][finite], errors[finite], snap.num_edges)
 
 
