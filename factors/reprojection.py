@@ -19,6 +19,8 @@ from typing import Protocol
 import gtsam
 import numpy as np
 
+from mgslam.geometry import relative_motion
+
 # Smallest accepted target depth relative to the host depth (the homogeneous z of ``q``, which
 # equals Z_target / Z_host for positive inverse depth). Same threshold as DPVO's MIN_DEPTH.
 MIN_DEPTH_RATIO = 0.2
@@ -64,14 +66,6 @@ def _pose_rt(pose: PoseLike) -> tuple[np.ndarray, np.ndarray]:
     if m.shape != (4, 4):
         raise ValueError(f"pose must be a gtsam.Pose3 or a 4x4 matrix, got shape {m.shape}")
     return m[:3, :3], m[:3, 3]
-
-
-def relative_motion(m_host: np.ndarray, m_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(R_ji, t_ji)`` taking host-camera points into the target camera (4x4 camera-to-world
-    poses, or stacks (b, 4, 4) of them)."""
-    r_jt = np.swapaxes(m_target[..., :3, :3], -1, -2)
-    t_ji = (r_jt @ (m_host[..., :3, 3] - m_target[..., :3, 3])[..., None])[..., 0]
-    return r_jt @ m_host[..., :3, :3], t_ji
 
 
 def _project(

@@ -95,3 +95,11 @@ def nearest_rotation(m: np.ndarray) -> np.ndarray:
     if np.linalg.det(r) < 0:
         r = u @ np.diag([1.0, 1.0, -1.0]) @ vt
     return r
+
+
+def relative_motion(m_host: np.ndarray, m_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_ji, t_ji)`` taking host-camera points into the target camera (4x4 camera-to-world
+    poses, or stacks (b, 4, 4) of them)."""
+    r_jt = np.swapaxes(m_target[..., :3, :3], -1, -2)
+    t_ji = (r_jt @ (m_host[..., :3, 3] - m_target[..., :3, 3])[..., None])[..., 0]
+    return r_jt @ m_host[..., :3, :3], t_ji

@@ -160,21 +160,20 @@ def _residuals(args: argparse.Namespace) -> int:
 
 def _run_ground_truth(run: Path):
     """The ground truth of the sequence a run folder's summary.json names."""
-    from mgslam.data.detect import open_sequence
+    from mgslam.data.detect import reopen_input
     from mgslam.errors import MgslamError
 
     folder = run.parent if run.suffix == ".npz" else run
     summary = folder / "summary.json"
     try:
         source = json.loads(summary.read_text())["input"]
+        reader = reopen_input(source, with_gt=True)
     except (OSError, ValueError, KeyError, TypeError):
         raise MgslamError(
             "no readable summary.json to find the ground truth; pass --gt FILE", summary
         ) from None
-    if not source.get("path") or not Path(source["path"]).exists():
-        where = f" {source['path']}" if source.get("path") else ""
-        raise MgslamError(f"the run's input{where} is not there to reopen; pass --gt FILE", summary)
-    reader = open_sequence(source["path"], kind=source.get("kind"), gt=source.get("gt"))
+    except MgslamError as exc:
+        raise MgslamError(f"{exc}; pass --gt FILE") from None
     gt = reader.ground_truth()
     if gt is None:
         raise MgslamError(f"{source['path']} has no ground truth; pass --gt FILE", summary)

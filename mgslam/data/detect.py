@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from mgslam.data.base import SequenceReader
 from mgslam.data.euroc import EurocReader
@@ -121,3 +123,22 @@ def open_sequence(
     if kind == "kitti":
         return KittiReader(path, width, height, calib=calib, gt=gt, **extra)
     return ImageFolderReader(path, width, height, calib=calib, gt=gt, **extra)
+
+
+def reopen_input(source: Mapping[str, Any], with_gt: bool = False) -> SequenceReader:
+    """The reader of a run's input as its ``summary.json`` ``input`` entry records it (path,
+    dataset kind, size, calibration; the ground-truth file too with ``with_gt``). MgslamError
+    where the record names no frames or they are gone."""
+    if not source.get("path"):
+        raise MgslamError("the run records no input path")
+    path = Path(source["path"])
+    if not path.exists():
+        raise MgslamError("the run's input frames are gone", path)
+    return open_sequence(
+        path,
+        kind=source.get("kind"),
+        width=int(source["width"]),
+        height=int(source["height"]),
+        calib=source.get("calib"),
+        gt=source.get("gt") if with_gt else None,
+    )

@@ -10,17 +10,18 @@ from __future__ import annotations
 
 import numpy as np
 
+from mgslam.geometry import relative_motion
+
 
 def fundamental_matrices(
     k: np.ndarray, host_poses: np.ndarray, target_poses: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Fundamental matrices (n, 3, 3) with ``x_target^T F x_host = 0`` for camera-to-world poses
     (n, 4, 4) of one pinhole camera ``k`` (3, 3), and the baselines (n,) between the views."""
-    host = np.asarray(host_poses, dtype=np.float64).reshape(-1, 4, 4)
-    target = np.asarray(target_poses, dtype=np.float64).reshape(-1, 4, 4)
-    r_tw = np.swapaxes(target[:, :3, :3], 1, 2)
-    r = r_tw @ host[:, :3, :3]  # host camera -> target camera
-    t = (r_tw @ (host[:, :3, 3] - target[:, :3, 3])[:, :, None])[:, :, 0]
+    r, t = relative_motion(  # host camera -> target camera
+        np.asarray(host_poses, dtype=np.float64).reshape(-1, 4, 4),
+        np.asarray(target_poses, dtype=np.float64).reshape(-1, 4, 4),
+    )
     cross = np.zeros((len(t), 3, 3))
     cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
     cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]

@@ -78,19 +78,10 @@ def render_pose(run: MappedRun, pose: np.ndarray) -> np.ndarray:
 def input_frames(run: MappedRun, every: int = 1) -> Iterator[tuple[int, Any, np.ndarray, bool]]:
     """(trajectory index, Frame, estimated pose, is keyframe) of every ``every``-th posed frame."""
     from mgslam.data.base import select_frames
-    from mgslam.data.detect import open_sequence
+    from mgslam.data.detect import reopen_input
 
     src = run.summary["input"]
-    path = Path(src["path"])
-    if not path.exists():
-        raise MgslamError("the run's input frames are gone", path)
-    reader = open_sequence(
-        path,
-        kind=src.get("kind"),
-        width=int(src["width"]),
-        height=int(src["height"]),
-        calib=src.get("calib"),
-    )
+    reader = reopen_input(src)
     stamps = run.trajectory.timestamps
     if len(stamps) == 0:
         return
