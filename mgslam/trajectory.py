@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from mgslam.atomic import atomic_open
 from mgslam.errors import MgslamError
@@ -37,6 +38,16 @@ class Trajectory:
 
     def path_length(self) -> float:
         return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum())
+
+    def interpolated(self, times: np.ndarray) -> Trajectory:
+        """The poses at ``times`` (within the span of these strictly increasing timestamps):
+        positions linearly, rotations along the geodesic (slerp)."""
+        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        t = self.timestamps
+        poses = np.tile(np.eye(4), (len(times), 1, 1))
+        poses[:, :3, :3] = Slerp(t, Rotation.from_matrix(self.poses[:, :3, :3]))(times).as_matrix()
+        poses[:, :3, 3] = np.stack([np.interp(times, t, self.positions[:, k]) for k in range(3)], 1)
+        return Trajectory(times, poses)
 
     def transformed(self, t: np.ndarray, scale: float = 1.0) -> Trajectory:
         """Apply the similarity ``x -> s R x + t`` (``t`` a 4x4 rigid transform) to every pose."""

@@ -18,7 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from mgslam.atomic import write_json
@@ -146,12 +146,7 @@ def _resample(source: Trajectory, frames: int, rate: float, where: Path) -> Traj
         )
     times = t[0] + np.arange(count) / rate
     times[-1] = min(times[-1], t[-1])
-    positions = np.stack([np.interp(times, t, source.positions[:, k]) for k in range(3)], axis=1)
-    rotations = Slerp(t, Rotation.from_matrix(source.poses[:, :3, :3]))(times).as_matrix()
-    poses = np.tile(np.eye(4), (count, 1, 1))
-    poses[:, :3, :3] = rotations
-    poses[:, :3, 3] = positions
-    return Trajectory(times - times[0], poses)
+    return Trajectory(times - times[0], source.interpolated(times).poses)
 
 
 def _level_rotation(poses: np.ndarray) -> np.ndarray:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mgslam.errors import MgslamError
 from mgslam.trajectory import Trajectory
@@ -99,24 +98,19 @@ def interpolated_poses(
     stamps = np.asarray(stamps, dtype=np.float64)
     order = np.argsort(trajectory.timestamps, kind="stable")
     times, poses = trajectory.timestamps[order], trajectory.poses[order]
+    first = np.concatenate([[True], np.diff(times) > 0])  # a repeated stamp: its first pose
+    times, poses = times[first], poses[first]
     kept, nearest = nearest_stamps(stamps, times, max_diff)
     out = poses[nearest].copy()
     at = stamps[kept]
     after = np.minimum(np.searchsorted(times, at, side="right"), len(times) - 1)
     before = np.maximum(after - 1, 0)
-    gap = times[after] - times[before]
     between = (
         (times[before] <= at)
         & (at < times[after])
         & (at - times[before] <= max_diff)
         & (times[after] - at <= max_diff)
-        & (gap > 0)
     )
     if between.any():
-        b, a = before[between], after[between]
-        share = ((at[between] - times[b]) / gap[between])[:, None]
-        r0, r1 = poses[b, :3, :3], poses[a, :3, :3]
-        turn = Rotation.from_matrix(np.swapaxes(r0, 1, 2) @ r1).as_rotvec()
-        out[between, :3, :3] = r0 @ Rotation.from_rotvec(share * turn).as_matrix()
-        out[between, :3, 3] = (1 - share) * poses[b, :3, 3] + share * poses[a, :3, 3]
+        out[between] = Trajectory(times, poses).interpolated(at[between]).poses
     return kept, out
