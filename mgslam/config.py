@@ -90,6 +90,7 @@ class FrontendConfig:
     patches_per_frame: int = _f(lo=1)
     optimization_window: int = _f(lo=1)
     patch_lifetime: int = _f(lo=1)
+    reference_rate: float = _f(lo=0)
     backward_frames: int = _f(lo=0)
     keyframe_threshold: float = _f(lo=0)
     keyframe_rotation_weight: float = _f(**FRACTION)

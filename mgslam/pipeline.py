@@ -38,9 +38,10 @@ def build_pipeline(
     config: Mapping[str, Any],
     intrinsics: Intrinsics,
     listeners: Sequence[KeyframeListener] = (),
+    frame_rate: float | None = None,
 ) -> Pipeline:
     """The configured backend, tracker, mapper and loop closer; keyframes go to the mapper, the
-    closer, then ``listeners``."""
+    closer, then ``listeners``. ``frame_rate`` (Hz) sizes the tracker's window."""
     front, back, seed = config["frontend"], config["backend"], config["run"]["seed"]
     flow = config["flow"]
     uses_torch = config["mapping"]["enabled"] or runs_on_torch(flow["kind"], flow)
@@ -62,6 +63,7 @@ def build_pipeline(
         depth_prior_rel=back["depth_prior_sigma"],
         pose_prior_sigma=back["pose_prior_sigma"],
         scale_prior_sigma=back["scale_prior_sigma"],
+        frame_rate=frame_rate,
     )
     if mapper is not None:
         tracker.keyframe_listeners.append(mapper.listener)

@@ -62,7 +62,9 @@ def run_slam(
     """
     out_dir.mkdir(parents=True, exist_ok=True)
     data = config["data"]
-    parts = build_pipeline(config, reader.intrinsics, listeners)
+    parts = build_pipeline(
+        config, reader.intrinsics, listeners, frame_rate=reader.frame_rate(data["stride"])
+    )
     tracker = parts.tracker
     _pin_threads_and_seed(config["run"]["threads"], config["run"]["seed"])
     expected = len(range(0, len(reader), max(data["stride"], 1)))
@@ -305,6 +307,7 @@ def _summary(
         "rotation_only_frames": run.rotation_only,
         "frames_with_pose": posed,
         "keyframes": keyframes,
+        "window_frames": {"optimization": tracker.window, "patch_lifetime": tracker.lifetime},
         "lost_frames": _lost_frames(tracker, run.rotations),
         "segments": tracker.stats.segments,
         "segment_depths": tracker.stats.segment_depths,

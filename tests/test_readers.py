@@ -516,6 +516,8 @@ def test_image_folder_timestamps_and_order(tmp_path: Path) -> None:
     reader = ImageFolderReader(tmp_path / "named", W, H, calib=calib, rate=10.0)
     assert [p.name for p in reader.paths] == ["img_1.bmp", "img_2.jpeg", "img_10.jpg"]
     np.testing.assert_allclose(reader.timestamps, [0.0, 0.1, 0.2])
+    assert reader.frame_rate() == pytest.approx(10.0) and reader.frame_rate(2) == pytest.approx(5.0)
+    assert reader.frame_rate(3) is None  # one frame: no step
     check_intrinsics(reader.intrinsics, (25.0, 25.0, 15.5, 11.5))
     means = [f.image.mean() for f in reader]
     assert means == sorted(means, reverse=True)  # img_1 was written last, brightest

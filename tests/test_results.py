@@ -93,6 +93,8 @@ def test_benchmark_tool_puts_its_result_on_record(
     assert record["command"] == "tools/benchmark.py " + " ".join(argv)
     assert len(record["commit"]) == 40 and isinstance(record["dirty"], bool)
     assert record["machine"]["cores"] >= 1 and record["machine"]["python"]
+    assert record["machine"]["cpu_id"].startswith("family ")
+    assert record["machine"]["simd"] in ("avx512", "avx512 held to avx2", "avx2", "other")
     assert record["rows"] == summarize(TRIALS) and len(record["records"]) == 3
     assert record["settings"]["sequences"][0]["name"] == "loop-room"
     args = tool.parse_args(["--quick"])

@@ -22,20 +22,35 @@ from typing import Any
 from mgslam.atomic import write_json
 from mgslam.bench.summary import format_table
 from mgslam.errors import MgslamError
+from mgslam.simd import cpu_flags
 
 KINDS = ("benchmark", "table")
 
 
 def machine_info() -> dict[str, Any]:
-    """The CPU, core count, load (1, 5, 15 min), memory, OS and Python of this machine."""
+    """The CPU (name, family and model, the SIMD level the libraries run at), core count, load
+    (1, 5, 15 min), memory, OS and Python of this machine.
+
+    Trajectories are repeatable on one kind of CPU only: held to AVX2, an AMD family 26 CPU
+    still tracks kitti_clip1 (seed 0) to 2.41 cm where the AVX2 CPUs of the records gave 3.06.
+    """
     cpu = platform.processor() or platform.machine()
+    ids: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in ids:
+                ids[key] = value.strip()
+            if len(ids) == 3:
                 break
     except OSError:
         pass
+    cpu = ids.get("model name", cpu)
+    flags = cpu_flags()
+    simd = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+    if simd == "avx512" and os.environ.get("NPY_DISABLE_CPU_FEATURES"):
+        simd = "avx512 held to avx2"
     memory_gib = None
     try:
         pages, size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
@@ -48,6 +63,8 @@ def machine_info() -> dict[str, Any]:
         load = None
     return {
         "cpu": cpu,
+        "cpu_id": f"family {ids.get('cpu family', '?')} model {ids.get('model', '?')}",
+        "simd": simd,
         "cores": os.cpu_count(),
         "load_average": load,
         "memory_gib": memory_gib,
@@ -160,6 +177,8 @@ def provenance(records: Sequence[dict[str, Any]], names: Sequence[str]) -> str:
         commit = (r.get("commit") or "unknown")[:10] + (" + changes" if r.get("dirty") else "")
         machine = r.get("machine") or {}
         where = f"{machine.get('cores', '?')}-core {machine.get('cpu', 'unknown CPU')}"
+        if machine.get("cpu_id"):
+            where += f" ({machine['cpu_id']}, {machine['simd']})"
         if machine.get("load_average"):
             where += f", load {machine['load_average'][0]:g}"
         parts.append(f"`{name}` (commit {commit}, {r['date'][:10]}, {where})")

@@ -92,6 +92,17 @@ class SequenceReader(ABC):
     def __iter__(self) -> Iterator[Frame]:
         """Frames in time order."""
 
+    @property
+    @abstractmethod
+    def timestamps(self) -> np.ndarray:
+        """Frame timestamps in seconds."""
+
+    def frame_rate(self, stride: int = 1) -> float | None:
+        """Frames per second of every ``stride``-th frame (the median step; None under 2 frames)."""
+        steps = np.diff(self.timestamps[:: max(stride, 1)])
+        steps = steps[steps > 0]
+        return float(1.0 / np.median(steps)) if len(steps) else None
+
     def ground_truth(self) -> Trajectory | None:
         """Camera-to-world ground-truth poses where the dataset has them."""
         return None

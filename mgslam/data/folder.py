@@ -106,7 +106,6 @@ class DecodedReader(SequenceReader):
 
     @property
     def timestamps(self) -> np.ndarray:
-        """Frame timestamps in seconds."""
         return self._stamps.copy()
 
     @property

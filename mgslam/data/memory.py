@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from mgslam.camera import Intrinsics
 from mgslam.data.base import SequenceReader
 from mgslam.data.frame import Frame
@@ -34,6 +36,10 @@ class FrameList(SequenceReader):
 
     def __iter__(self) -> Iterator[Frame]:
         return iter(self.frames)
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.array([f.timestamp for f in self.frames], dtype=np.float64)
 
     def ground_truth(self) -> Trajectory | None:
         return self.gt

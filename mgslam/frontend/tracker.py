@@ -46,6 +46,7 @@ from mgslam.frontend.records import (
 )
 from mgslam.frontend.remeasure import Remeasured, remeasure
 from mgslam.frontend.sampler import PatchSampler
+from mgslam.frontend.window import window_frames
 from mgslam.geometry import invert_pose
 from mgslam.trajectory import Trajectory
 
@@ -65,7 +66,8 @@ class TrackerStats:
 
 
 class Tracker:
-    """DPVO-style visual odometry whose bundle adjustment is the GTSAM backend."""
+    """DPVO-style visual odometry whose bundle adjustment is the GTSAM backend; ``frame_rate``
+    (Hz) sizes its window and patch lifetime (``mgslam.frontend.window``)."""
 
     def __init__(
         self,
@@ -78,8 +80,10 @@ class Tracker:
         depth_prior_rel: float = 1.0,
         pose_prior_sigma: float = 1e-4,
         scale_prior_sigma: float = 1e-3,
+        frame_rate: float | None = None,
     ):
         self.cfg = config
+        self.window, self.lifetime = window_frames(config, frame_rate)
         self.intrinsics = intrinsics
         self.calib = intrinsics.vector
         self.backend = backend
@@ -184,13 +188,9 @@ class Tracker:
         return dict(zip(frames, self.backend.poses(frames), strict=True))
 
     def add_loop_edges(
-        self,
-        host: int,
-        target: int,
-        patch_ids: np.ndarray,
-        flow_targets: np.ndarray,
+        self, host: int, target: int, patch_ids: np.ndarray, flow_targets: np.ndarray,
         confidences: np.ndarray,
-    ) -> str:
+    ) -> str:  # fmt: skip
         """Add the loop batch of edges from ``host``'s patches into ``target``; returns its name.
 
         The flow targets come from the loop verification (the frames are far apart in the graph,
@@ -361,7 +361,7 @@ class Tracker:
         before = self.backend.pose(frames[-2]) if len(frames) >= 2 else None
         # lost frames since ``prev`` extend the step
         predicted = predict_pose(pose_prev, before, cfg["motion_damping"] * (1 + self._lost_run))
-        hosts = frames[-cfg["patch_lifetime"] :]
+        hosts = frames[-self.lifetime :]
         motion = MotionState(pose_prev, self._scene_inverse_depth, self._lost_run)
         located = self.locator.locate(grey, frames, hosts, predicted, self.edges.newest, motion)
         if located is None:
@@ -395,7 +395,7 @@ class Tracker:
 
     def _backward_targets(self) -> list[int]:
         """The previous ``backward_frames`` frames of the window (DPVO's backward edges)."""
-        count = min(self.cfg["backward_frames"], self.cfg["optimization_window"] - 1)
+        count = min(self.cfg["backward_frames"], self.window - 1)
         return self.segment_frames[-count - 1 : -1] if count > 0 else []
 
     def _optimize(self, n: int) -> None:
@@ -476,8 +476,8 @@ class Tracker:
         rebase_dropped(self.records, k, i, relative)
 
     def _freeze_old_batches(self) -> None:
-        self.edges.freeze_outside(set(self.graph.frames[-self.cfg["optimization_window"] :]))
-        keep = set(self.graph.frames[-self.cfg["patch_lifetime"] - 1 :])
+        self.edges.freeze_outside(set(self.graph.frames[-self.window :]))
+        keep = set(self.graph.frames[-self.lifetime - 1 :])
         for frame in [f for f in self.images if f not in keep]:
             del self.images[frame]
             self.locator.forget(frame)
