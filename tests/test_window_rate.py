@@ -15,7 +15,7 @@ from mgslam.pipeline import build_pipeline
 
 @pytest.mark.parametrize(
     ("rate", "expected"),
-    [(None, 10), (10.0, 10), (15.0, 10), (20.0, 13), (31.19, 21), (60.0, 40)],
+    [(None, 10), (10.0, 10), (15.0, 10), (20.0, 13), (31.19, 21), (60.0, 40), (1000.0, 40)],
 )
 def test_frames_at_rate_scales_up_only(rate: float | None, expected: int) -> None:
     assert frames_at_rate(10, rate, 15.0) == expected
