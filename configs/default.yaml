@@ -11,8 +11,11 @@ frontend:
   patches_per_frame: 96     # DPVO default
   optimization_window: 10   # frames whose poses the front-end window optimizes
   patch_lifetime: 13        # frames a patch is connected forward
-  reference_rate: 15.0      # Hz the two counts above are for: faster video scales them up to span
-                            # the same time (fr1/rpy at 31 Hz: 21 and 27), slower keeps them (0: off)
+  reference_rate: 0.0       # >0: Hz the two counts above are for; faster video scales them up to
+                            # span the same time (15: fr1/rpy at 31 Hz 21 and 27). Off: synthetic
+                            # 20-31 Hz renders gain 20-45 % with 15, real fr1/rpy does not (seeds
+                            # 0-19 no loop 4.33 / 4.27 cm, seeds 0-7 with loops 3.23 / 3.47) and
+                            # tracks at 0.6 of the frame rate
   backward_frames: 0        # previous frames each new frame's patches are measured into (DPVO's backward edges)
   keyframe_threshold: 25.0  # px mean flow below which a frame is dropped (DPVO: 15 at 1/4 res)
   keyframe_rotation_weight: 1.0  # share of the whole flow in that motion, the rest translation-only (DPVO: 0.5)

@@ -25,12 +25,18 @@ def test_zero_reference_keeps_the_count() -> None:
     assert frames_at_rate(13, 120.0, 0.0) == 13
 
 
-@pytest.mark.parametrize(("rate", "window", "lifetime"), [(None, 10, 13), (31.19, 21, 27)])
-def test_tracker_window_follows_the_rate(rate: float | None, window: int, lifetime: int) -> None:
-    config = load_config(overrides=["mapping.enabled=false", "loop.enabled=false"])
+@pytest.mark.parametrize(
+    ("reference", "rate", "window", "lifetime"),
+    [("0", 31.19, 10, 13), ("15", None, 10, 13), ("15", 10.0, 10, 13), ("15", 31.19, 21, 27)],
+)
+def test_tracker_window_follows_the_rate(
+    reference: str, rate: float | None, window: int, lifetime: int
+) -> None:
+    overrides = ["mapping.enabled=false", "loop.enabled=false"]
+    assert load_config(overrides=overrides)["frontend"]["reference_rate"] == 0.0  # off by default
+    config = load_config(overrides=[*overrides, f"frontend.reference_rate={reference}"])
     front = config["frontend"]
     assert (front["optimization_window"], front["patch_lifetime"]) == (10, 13)
-    assert front["reference_rate"] == 15.0
     tracker = build_pipeline(config, synthetic_intrinsics(64, 48), frame_rate=rate).tracker
     assert (tracker.window, tracker.lifetime) == (window, lifetime)
 
