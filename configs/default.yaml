@@ -33,8 +33,8 @@ frontend:
 flow:
   # learned (LK + the shipped head) against lk, back to back (docs/results/flow-lk-learned.json,
   # --no-loop --no-map, seeds 0-4): lower median ATE on both held-out rooms, kitti_clip1 (by
-  # 40-45 %) and fr1/rpy (4.27 / 4.44 cm), higher on kitti_clip2 (17.5 / 15.0; seeds 0-2 11.6 /
-  # 15.0), 1.03 of lk's frame rate; the three-lap loop with loop closure 0.45 against 0.64 cm
+  # 40-45 %) and fr1/rpy (4.07 / 4.43 cm), higher on kitti_clip2 (17.5 / 15.0; seeds 0-2 11.6 /
+  # 15.0), 0.96 of lk's frame rate; the three-lap loop with loop closure 0.45 against 0.64 cm
   kind: learned             # lk | learned (LK + the shipped head) | dpvo
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
