@@ -124,7 +124,7 @@ def test_snapshot_holds_what_the_tools_need(snap: GraphSnapshot, run_dir: Path) 
     assert len(a["update_seconds"]) > 0 and a["update_cliques"].max() > 0
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["keyframes"] == len(snap.frames)
-    assert summary["window_frames"] == {"optimization": 10, "patch_lifetime": 13}  # 15 Hz
+    assert summary["window_frames"] == {"optimization": 10, "patch_lifetime": 13}
 
 
 def test_load_snapshot_errors_name_the_file(tmp_path: Path, snap: GraphSnapshot) -> None:

@@ -1,4 +1,4 @@
-"""The window and the patch lifetime span the same time at frame rates above the reference."""
+"""The window and the patch lifetime can span the same time at frame rates above a reference."""
 
 from __future__ import annotations
 

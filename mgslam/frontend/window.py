@@ -14,8 +14,9 @@ def frames_at_rate(count: int, rate: float | None, reference: float) -> int:
 
     A 10-frame window is 0.67 s at 15 Hz but a third of a second on 31 Hz handheld video, too
     short a baseline to pin the translation (fr1/rpy, and its blurred render with flows 0.13 px
-    from the truth: ATE 3.7 cm, with 20 / 25 frames 2.1). Slower video keeps the counts: a
-    shorter patch life cost the 10 Hz KITTI clips. At most ``MAX_SCALE`` times ``count``: the
+    from the truth: ATE 3.7 cm, with 20 / 25 frames 2.1; the real frames do not gain, so the
+    default reference is 0). Slower video keeps the counts: a shorter patch life cost the 10 Hz
+    KITTI clips. At most ``MAX_SCALE`` times ``count``: the
     edges a frame grow with the lifetime (timestamps that claim 1000 Hz would stall tracking).
     """
     if not rate or reference <= 0 or rate <= reference:
