@@ -50,3 +50,14 @@ def pin_avx2(environ: MutableMapping[str, str] = os.environ, flags: set[str] | N
     for name, value in AVX2_ONLY.items():
         environ.setdefault(name, value)
     return True
+
+
+def simd_level(
+    environ: MutableMapping[str, str] = os.environ, flags: set[str] | None = None
+) -> str:
+    """The SIMD level numpy runs at here: 'avx512', 'avx512 held to avx2' (numpy's AVX-512
+    kernels disabled, as ``pin_avx2`` does), 'avx2' or 'other'."""
+    flags = cpu_flags() if flags is None else flags
+    if "avx512f" in flags:
+        return "avx512 held to avx2" if environ.get("NPY_DISABLE_CPU_FEATURES") else "avx512"
+    return "avx2" if "avx2" in flags else "other"

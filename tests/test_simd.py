@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mgslam.simd import AVX2_ONLY, cpu_flags, pin_avx2
+from mgslam.simd import AVX2_ONLY, cpu_flags, pin_avx2, simd_level
 
 AVX512_CPU = {"sse2", "avx", "avx2", "fma", "avx512f", "avx512bw"}
 
@@ -31,6 +31,15 @@ def test_no_avx512_or_the_opt_out_leaves_the_environment_alone() -> None:
     env = {"MGSLAM_NATIVE_SIMD": "1"}
     assert not pin_avx2(env, AVX512_CPU)
     assert env == {"MGSLAM_NATIVE_SIMD": "1"}
+
+
+def test_simd_level_says_whether_the_pin_holds_numpy() -> None:
+    env: dict[str, str] = {}
+    assert simd_level(env, AVX512_CPU) == "avx512"
+    pin_avx2(env, AVX512_CPU)
+    assert simd_level(env, AVX512_CPU) == "avx512 held to avx2"
+    assert simd_level({}, {"sse2", "avx", "avx2", "fma"}) == "avx2"
+    assert simd_level({}, {"sse2"}) == "other"
 
 
 def test_cpu_flags_read_the_first_flags_line(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ from typing import Any
 from mgslam.atomic import write_json
 from mgslam.bench.summary import format_table
 from mgslam.errors import MgslamError
-from mgslam.simd import cpu_flags
+from mgslam.simd import simd_level
 
 KINDS = ("benchmark", "table")
 
@@ -47,10 +47,6 @@ def machine_info() -> dict[str, Any]:
     except OSError:
         pass
     cpu = ids.get("model name", cpu)
-    flags = cpu_flags()
-    simd = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
-    if simd == "avx512" and os.environ.get("NPY_DISABLE_CPU_FEATURES"):
-        simd = "avx512 held to avx2"
     memory_gib = None
     try:
         pages, size = os.sysconf("SC_PHYS_PAGES"), os.sysconf("SC_PAGE_SIZE")
@@ -64,7 +60,7 @@ def machine_info() -> dict[str, Any]:
     return {
         "cpu": cpu,
         "cpu_id": f"family {ids.get('cpu family', '?')} model {ids.get('model', '?')}",
-        "simd": simd,
+        "simd": simd_level(),
         "cores": os.cpu_count(),
         "load_average": load,
         "memory_gib": memory_gib,

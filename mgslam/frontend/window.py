@@ -16,12 +16,12 @@ def frames_at_rate(count: int, rate: float | None, reference: float) -> int:
     short a baseline to pin the translation (fr1/rpy, and its blurred render with flows 0.13 px
     from the truth: ATE 3.7 cm, with 20 / 25 frames 2.1; the real frames do not gain, so the
     default reference is 0). Slower video keeps the counts: a shorter patch life cost the 10 Hz
-    KITTI clips. At most ``MAX_SCALE`` times ``count``: the
-    edges a frame grow with the lifetime (timestamps that claim 1000 Hz would stall tracking).
+    KITTI clips. At most ``MAX_SCALE`` times ``count``: the edges a frame grow with the lifetime
+    (timestamps that claim 1000 Hz would stall tracking).
     """
     if not rate or reference <= 0 or rate <= reference:
         return count
-    return max(count, round(count * min(rate / reference, MAX_SCALE)))
+    return round(count * min(rate / reference, MAX_SCALE))  # > count before rounding
 
 
 def window_frames(frontend: Mapping[str, Any], rate: float | None) -> tuple[int, int]:
