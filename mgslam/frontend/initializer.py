@@ -48,8 +48,12 @@ def two_view_geometry(
     K: np.ndarray,
 ) -> TwoView | None:
     """Relative pose (unit translation) of the frames seeing pixels ``p0`` at ``p1``, and the
-    points triangulated in the first; None where the essential matrix fits too few of them."""
-    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    points triangulated in the first; None where the essential matrix fits too few of them.
+
+    MAGSAC++ (OpenCV's USAC), not plain RANSAC: on forward driving with distant points the
+    minimal-sample winner can trade heading for rotation (kitti_clip2's first pair, 20
+    samplings: RANSAC 4 of them 5-55 degrees off the true heading, MAGSAC++ all within 3.3)."""
+    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=1.0)
     if E is None or E.shape != (3, 3):
         return None
     inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
