@@ -11,9 +11,10 @@ import cv2
 import numpy as np
 
 from mgslam.data.frame import Frame
+from mgslam.eval.epipolar import sampson_distances
 from mgslam.frontend.flow import LKFlow
 from mgslam.frontend.locator import solve_pnp
-from mgslam.geometry import nearest_rotation
+from mgslam.geometry import invert_pose, make_pose, nearest_rotation
 
 MIN_POINTS = 30  # tracks, essential-matrix inliers and triangulated points a geometry needs
 TRACKED = 0.2  # confidence below which a track is dropped
@@ -24,6 +25,7 @@ MAX_ERROR_PX = 2.0  # reprojection error of a triangulated point in the last fra
 # depth far worse: the first pair that initializes, seeds 0-8, fr1/rpy 8.2-13.7x, the KITTI clips
 # 74-156x, synthetic rooms 14-116x.
 MIN_TRANSLATION_EVIDENCE = 5.0
+ESTIMATORS = (cv2.USAC_MAGSAC, cv2.RANSAC)  # essential-matrix estimators (see two_view_geometry)
 
 
 @dataclass
@@ -50,19 +52,19 @@ def two_view_geometry(
     """Relative pose (unit translation) of the frames seeing pixels ``p0`` at ``p1``, and the
     points triangulated in the first; None where the essential matrix fits too few of them.
 
-    MAGSAC++ (OpenCV's USAC), not plain RANSAC: on forward driving with distant points the
-    minimal-sample winner can trade heading for rotation (kitti_clip2's first pair, 20
-    samplings: RANSAC 4 of them 5-55 degrees off the true heading, MAGSAC++ all within 3.3)."""
-    E, mask = cv2.findEssentialMat(p0, p1, K, method=cv2.USAC_MAGSAC, prob=0.999, threshold=1.0)
-    if E is None or E.shape != (3, 3):
+    Each of ``ESTIMATORS`` proposes an essential matrix; the pose whose epipolar lines fit all
+    the tracks best (truncated squared Sampson distance) wins. Neither estimator alone is safe
+    (20 samplings of each first pair, tests/test_two_view_init.py): on kitti_clip2 (forward
+    driving, distant points) plain RANSAC put 5 of them 5-55 degrees off the true heading,
+    MAGSAC++ at most 3.3; on the held-out synthetic line41 MAGSAC++ put 3 of them 88 degrees
+    off, RANSAC 8 of them 6-12 degrees. The better fit of the two: at most 3.6 on either."""
+    candidates = [c for method in ESTIMATORS if (c := _essential_pose(p0, p1, K, method))]
+    if not candidates:
         return None
-    inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
+    inliers, R, t, mask = min(candidates, key=lambda c: _epipolar_cost(c[1], c[2], p0, p1, K))
     if inliers < MIN_POINTS:
         return None
-    t = t.reshape(3) / np.linalg.norm(t)
-    t_10 = np.eye(4)  # camera 0 to camera 1
-    t_10[:3, :3] = R
-    t_10[:3, 3] = t
+    t_10 = make_pose(R, t)  # camera 0 to camera 1
     P0 = K @ np.eye(3, 4)
     P1 = K @ t_10[:3]
     hom = cv2.triangulatePoints(P0, P1, p0.T, p1.T)
@@ -79,6 +81,30 @@ def two_view_geometry(
     if rotation_residual(p0, p1, K) < MIN_TRANSLATION_EVIDENCE * np.median(err[ok]):
         return None  # a turn explains the tracks nearly as well: no parallax to triangulate
     return TwoView(t_10, pts, ok)
+
+
+def _essential_pose(
+    p0: np.ndarray, p1: np.ndarray, K: np.ndarray, method: int
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(points in front, R, unit t, inlier mask)`` of the essential matrix that ``method``
+    estimates, decomposed by cheirality; None where it finds none."""
+    E, mask = cv2.findEssentialMat(p0, p1, K, method=method, prob=0.999, threshold=1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
+    return int(inliers), R, t.reshape(3) / np.linalg.norm(t), mask
+
+
+def _epipolar_cost(
+    R: np.ndarray, t: np.ndarray, p0: np.ndarray, p1: np.ndarray, K: np.ndarray
+) -> float:
+    """Sum over the tracks of the squared Sampson distance (px) under pose ``(R, t)`` (camera 0
+    to camera 1), each capped at 1 px squared (MSAC's cost)."""
+    n = len(p0)
+    host = np.broadcast_to(np.eye(4), (n, 4, 4))
+    target = np.broadcast_to(invert_pose(make_pose(R, t)), (n, 4, 4))  # camera 1 in camera 0
+    distance = sampson_distances(K, host, target, p0, p1)
+    return float(np.minimum(np.nan_to_num(distance, nan=1.0) ** 2, 1.0).sum())
 
 
 def rotation_residual(p0: np.ndarray, p1: np.ndarray, K: np.ndarray) -> float:
