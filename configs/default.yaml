@@ -32,9 +32,10 @@ frontend:
 
 flow:
   # learned (LK + the shipped head) against lk, back to back (docs/results/flow-lk-learned.json,
-  # --no-loop --no-map, seeds 0-4): lower median ATE on both held-out rooms, kitti_clip1 (by
-  # 40-45 %) and fr1/rpy (4.07 / 4.43 cm), higher on kitti_clip2 (17.5 / 15.0; seeds 0-2 11.6 /
-  # 15.0), 0.96 of lk's frame rate; the three-lap loop with loop closure 0.45 against 0.64 cm
+  # --no-loop --no-map, seeds 0-4): lower median ATE on every sequence, the held-out rooms
+  # loop40 2.04 / 3.37 and line41 0.52 / 0.60 cm, kitti_clip1 3.06 / 4.98, kitti_clip2 11.90 /
+  # 16.12, fr1/rpy 4.33 / 4.51; 0.97 of lk's frame rate; the three-lap loop with loop closure
+  # 0.45 against 0.64 cm
   kind: learned             # lk | learned (LK + the shipped head) | dpvo
   weights: ""               # checkpoint for learned/dpvo (learned: default the shipped head)
   head: lk_head             # learned: shipped LK-head weights by name (patchnet: the network)
