@@ -103,3 +103,16 @@ def relative_motion(m_host: np.ndarray, m_target: np.ndarray) -> tuple[np.ndarra
     r_jt = np.swapaxes(m_target[..., :3, :3], -1, -2)
     t_ji = (r_jt @ (m_host[..., :3, 3] - m_target[..., :3, 3])[..., None])[..., 0]
     return r_jt @ m_host[..., :3, :3], t_ji
+
+
+def sampson_error(K: np.ndarray, E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Sampson distance (px) of pixel pairs ``x1 -> x2`` to ``x2^T F x1 = 0``, F from E and K."""
+    k_inv = np.linalg.inv(K)
+    F = k_inv.T @ E @ k_inv
+    h1 = np.c_[x1, np.ones(len(x1))]
+    h2 = np.c_[x2, np.ones(len(x2))]
+    fx1 = h1 @ F.T
+    ftx2 = h2 @ F
+    num = np.einsum("ij,ij->i", h2, fx1) ** 2
+    den = fx1[:, 0] ** 2 + fx1[:, 1] ** 2 + ftx2[:, 0] ** 2 + ftx2[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-12))

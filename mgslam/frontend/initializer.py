@@ -11,10 +11,9 @@ import cv2
 import numpy as np
 
 from mgslam.data.frame import Frame
-from mgslam.eval.epipolar import sampson_distances
 from mgslam.frontend.flow import LKFlow
 from mgslam.frontend.locator import solve_pnp
-from mgslam.geometry import invert_pose, make_pose, nearest_rotation
+from mgslam.geometry import make_pose, nearest_rotation, sampson_error
 
 MIN_POINTS = 30  # tracks, essential-matrix inliers and triangulated points a geometry needs
 TRACKED = 0.2  # confidence below which a track is dropped
@@ -61,7 +60,7 @@ def two_view_geometry(
     candidates = [c for method in ESTIMATORS if (c := _essential_pose(p0, p1, K, method))]
     if not candidates:
         return None
-    inliers, R, t, mask = min(candidates, key=lambda c: _epipolar_cost(c[1], c[2], p0, p1, K))
+    _, inliers, R, t, mask = min(candidates, key=lambda c: c[0])
     if inliers < MIN_POINTS:
         return None
     t_10 = make_pose(R, t)  # camera 0 to camera 1
@@ -85,26 +84,16 @@ def two_view_geometry(
 
 def _essential_pose(
     p0: np.ndarray, p1: np.ndarray, K: np.ndarray, method: int
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(points in front, R, unit t, inlier mask)`` of the essential matrix that ``method``
-    estimates, decomposed by cheirality; None where it finds none."""
+) -> tuple[float, int, np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(cost, points in front, R, unit t, inlier mask)`` of the essential matrix that
+    ``method`` estimates, decomposed by cheirality; the cost is MSAC's over all the tracks (the
+    squared Sampson distance in px, each capped at 1). None where it finds none."""
     E, mask = cv2.findEssentialMat(p0, p1, K, method=method, prob=0.999, threshold=1.0)
     if E is None or E.shape != (3, 3):
         return None
     inliers, R, t, mask = cv2.recoverPose(E, p0, p1, K, mask=mask)
-    return int(inliers), R, t.reshape(3) / np.linalg.norm(t), mask
-
-
-def _epipolar_cost(
-    R: np.ndarray, t: np.ndarray, p0: np.ndarray, p1: np.ndarray, K: np.ndarray
-) -> float:
-    """Sum over the tracks of the squared Sampson distance (px) under pose ``(R, t)`` (camera 0
-    to camera 1), each capped at 1 px squared (MSAC's cost)."""
-    n = len(p0)
-    host = np.broadcast_to(np.eye(4), (n, 4, 4))
-    target = np.broadcast_to(invert_pose(make_pose(R, t)), (n, 4, 4))  # camera 1 in camera 0
-    distance = sampson_distances(K, host, target, p0, p1)
-    return float(np.minimum(np.nan_to_num(distance, nan=1.0) ** 2, 1.0).sum())
+    cost = float(np.minimum(sampson_error(K, E, p0, p1) ** 2, 1.0).sum())
+    return cost, int(inliers), R, t.reshape(3) / np.linalg.norm(t), mask
 
 
 def rotation_residual(p0: np.ndarray, p1: np.ndarray, K: np.ndarray) -> float:

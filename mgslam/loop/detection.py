@@ -18,6 +18,7 @@ import pycolmap
 
 from mgslam.camera import Intrinsics
 from mgslam.frontend.flow import LKFlow
+from mgslam.geometry import sampson_error
 
 REFERENCE_WIDTH = 640.0
 
@@ -134,16 +135,3 @@ class LoopVerifier:
         err = sampson_error(self.intrinsics.K, essential, targets, centres)
         conf = np.where((conf > self.min_confidence) & (err < self.max_error), conf, 0.0)
         return targets, conf
-
-
-def sampson_error(K: np.ndarray, E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Sampson distance (px) of pixel pairs ``x1 -> x2`` to ``x2^T F x1 = 0``, F from E and K."""
-    k_inv = np.linalg.inv(K)
-    F = k_inv.T @ E @ k_inv
-    h1 = np.c_[x1, np.ones(len(x1))]
-    h2 = np.c_[x2, np.ones(len(x2))]
-    fx1 = h1 @ F.T
-    ftx2 = h2 @ F
-    num = np.einsum("ij,ij->i", h2, fx1) ** 2
-    den = fx1[:, 0] ** 2 + fx1[:, 1] ** 2 + ftx2[:, 0] ** 2 + ftx2[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-12))
