@@ -1,5 +1,5 @@
-"""``mgslam graph``: inspect a run's factor-graph snapshot (summary, dot, plot, residuals, flow
-errors against ground truth)."""
+"""``mgslam graph``: inspect a run's factor-graph snapshot (summary, dot, plot, residuals; flow
+errors and pair headings against ground truth)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from mgslam.cli.arguments import positive_int
 
 
 def _frame_range(text: str) -> tuple[int | None, int | None]:
@@ -84,7 +86,11 @@ def register(subparsers: Any) -> None:
         help="arrow length factor (default 1: true pixels; residuals are often sub-pixel)",
     )
     p.set_defaults(func=_residuals)
+    _register_ground_truth_actions(actions, run_help)
 
+
+def _register_ground_truth_actions(actions: Any, run_help: str) -> None:
+    """The actions that measure a run against ground truth."""
     p = actions.add_parser(
         "flow-errors",
         help="each edge's flow against the ground truth's epipolar lines, by the edge's weight",
@@ -94,6 +100,29 @@ def register(subparsers: Any) -> None:
         "correlation of weight and error.",
     )
     p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    _ground_truth_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_flow_errors)
+
+    p = actions.add_parser(
+        "headings",
+        help="each frame pair's direction of travel from its own flows and from the run's "
+        "poses, against the ground truth's, by frame gap",
+        description="For every (host, target) pair with enough edges: the direction of travel "
+        "of the essential matrix its measured flows alone give and that of the run's "
+        "poses, each as the angle to the ground truth's, and the flows' Sampson distances under "
+        "the three motions; medians by frame gap. Flows nearer the truth than the run's poses: "
+        "the optimization lost a translation the flows held.",
+    )
+    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    _ground_truth_arguments(p)
+    min_edges = "fewest weighted edges a pair needs (default 40; 5 at least)"
+    p.add_argument("--min-edges", type=positive_int, default=40, metavar="N", help=min_edges)
+    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    p.set_defaults(func=_headings)
+
+
+def _ground_truth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--gt",
         metavar="FILE",
@@ -107,8 +136,6 @@ def register(subparsers: Any) -> None:
         metavar="S",
         help="largest time difference in seconds between a frame and its ground-truth pose",
     )
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
-    p.set_defaults(func=_flow_errors)
 
 
 def _load(args: argparse.Namespace):
@@ -186,9 +213,21 @@ def _flow_errors(args: argparse.Namespace) -> int:
         flow_error_report,
         format_flow_error_report,
     )
-    from mgslam.trajectory import read_trajectory
 
     snap = _load(args)
-    gt = read_trajectory(args.gt) if args.gt else _run_ground_truth(Path(args.run))
-    report = flow_error_report(edge_flow_errors(snap, gt, args.max_diff))
+    report = flow_error_report(edge_flow_errors(snap, _ground_truth(args), args.max_diff))
     return _emit(report, args.json, format_flow_error_report)
+
+
+def _ground_truth(args: argparse.Namespace):
+    from mgslam.trajectory import read_trajectory
+
+    return read_trajectory(args.gt) if args.gt else _run_ground_truth(Path(args.run))
+
+
+def _headings(args: argparse.Namespace) -> int:
+    from mgslam.inspect.headings import format_heading_report, heading_report, pair_headings
+
+    snap = _load(args)
+    result = pair_headings(snap, _ground_truth(args), args.max_diff, max(args.min_edges, 5))
+    return _emit(heading_report(result), args.json, format_heading_report)

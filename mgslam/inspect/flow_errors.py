@@ -36,13 +36,21 @@ class EdgeFlowErrors:
     edges: int  # all edges of the snapshot
 
 
-def edge_flow_errors(snap: GraphSnapshot, gt: Trajectory, max_diff: float = 0.02) -> EdgeFlowErrors:
-    """The Sampson distance of every edge's measured target under the ground-truth poses of its
-    frames (interpolated at their timestamps, from poses within ``max_diff`` seconds)."""
+def ground_truth_poses(
+    snap: GraphSnapshot, gt: Trajectory, max_diff: float
+) -> dict[int, np.ndarray]:
+    """The ground truth's camera-to-world pose of every snapshot frame it covers, interpolated at
+    the frame's timestamp from poses within ``max_diff`` seconds."""
     frames = np.concatenate([snap.frames, snap.dropped_frames])
     stamps = np.concatenate([snap.timestamps, snap.arrays["dropped_timestamp"]])
     mine, poses = interpolated_poses(gt, stamps, max_diff)
-    pose_of = {int(frames[i]): pose for i, pose in zip(mine, poses, strict=True)}
+    return {int(frames[i]): pose for i, pose in zip(mine, poses, strict=True)}
+
+
+def edge_flow_errors(snap: GraphSnapshot, gt: Trajectory, max_diff: float = 0.02) -> EdgeFlowErrors:
+    """The Sampson distance of every edge's measured target under the ground-truth poses of its
+    frames (interpolated at their timestamps, from poses within ``max_diff`` seconds)."""
+    pose_of = ground_truth_poses(snap, gt, max_diff)
     hosts, targets = snap.edge_host, snap.edge_target
     posed = np.fromiter(pose_of, dtype=np.int64, count=len(pose_of))
     known = np.isin(hosts, posed) & np.isin(targets, posed)
