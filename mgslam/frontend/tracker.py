@@ -11,8 +11,7 @@ After ``relocalize_after`` lost frames in a row the tracker also collects frames
 two-view initialization (``initializer``). Whichever succeeds first wins: a frame located against
 the old segment resumes it; a new initialization freezes the old segment and starts a new one,
 placed where the motion model left the camera and scaled to the old segment's scene depth, under
-a gauge prior of its own. Segments are not joined: the loop closer leaves loops between segments
-out.
+a gauge prior of its own, until a loop joins it to the older map (``segments``).
 """
 
 from __future__ import annotations
@@ -46,6 +45,7 @@ from mgslam.frontend.records import (
 )
 from mgslam.frontend.remeasure import Remeasured, remeasure
 from mgslam.frontend.sampler import PatchSampler
+from mgslam.frontend.segments import SegmentMaps
 from mgslam.frontend.window import window_frames
 from mgslam.geometry import invert_pose
 from mgslam.trajectory import Trajectory
@@ -109,9 +109,15 @@ class Tracker:
             config["min_pnp_inliers"],
         )
         self.edges = WindowEdges(
-            self.graph, backend, projector, flow, self.images, self.stats.timings, huber,
+            self.graph,
+            backend,
+            projector,
+            flow,
+            self.images,
+            self.stats.timings,
+            huber,
             config["max_edge_rotation"],
-        )  # fmt: skip
+        )
         self.keyframe_policy = KeyframePolicy(
             self.graph,
             backend,
@@ -132,7 +138,7 @@ class Tracker:
         self._anchor: tuple[int, np.ndarray] | None = None  # (frame, relative) lost frames follow
         self._anchor_depth = 1.0  # median scene depth of the segment that was lost
         self._scene_inverse_depth = 1.0  # the last median inverse depth (see its method)
-        self._joined: dict[int, int] = {}  # segment -> the older segment a loop joined it to
+        self.maps = SegmentMaps(self.stats.segments, self.stats.joins)
 
     # public -----------------------------------------------------------------------------------
     def process(self, frame: Frame) -> None:
@@ -154,25 +160,14 @@ class Tracker:
             self._mark_lost(self.initializer.frame_indices)
         self._confirm_keyframes(everything=True)
 
-    def segment_of(self, frame: int) -> int:
-        """Which segment (0, 1, ...) tracked graph frame ``frame``."""
-        return int(np.searchsorted(self.stats.segments, frame, side="right")) - 1
-
     def map_of(self, frame: int) -> int:
         """The map of graph frame ``frame``: the oldest of the segments loops joined to its own."""
-        segment = self.segment_of(frame)
-        while segment in self._joined:
-            segment = self._joined[segment]
-        return segment
+        return self.maps.map_of(frame)
 
     def join_maps(self, frame_a: int, frame_b: int) -> None:
         """Join the maps of two frames whose loop batches (both directions) were just added: the
         younger map loses its gauge prior, and the loop holds it to the older one."""
-        a, b = self.map_of(frame_a), self.map_of(frame_b)
-        young, old = max(a, b), min(a, b)
-        self.backend.remove(f"gauge{self.stats.segments[young]}")
-        self._joined[young] = old
-        self.stats.joins.append([self.stats.segments[young], self.stats.segments[old]])
+        self.backend.remove(f"gauge{self.maps.join(frame_a, frame_b)}")
 
     def remove_loop_edges(self, name: str) -> None:
         self.edges.remove_loop(name)
@@ -188,9 +183,13 @@ class Tracker:
         return dict(zip(frames, self.backend.poses(frames), strict=True))
 
     def add_loop_edges(
-        self, host: int, target: int, patch_ids: np.ndarray, flow_targets: np.ndarray,
+        self,
+        host: int,
+        target: int,
+        patch_ids: np.ndarray,
+        flow_targets: np.ndarray,
         confidences: np.ndarray,
-    ) -> str:  # fmt: skip
+    ) -> str:
         """Add the loop batch of edges from ``host``'s patches into ``target``; returns its name.
 
         The flow targets come from the loop verification (the frames are far apart in the graph,
@@ -210,9 +209,12 @@ class Tracker:
         self.stats.timings["loop_optimization"] += time.perf_counter() - t
 
     def remeasure_graph(
-        self, images: Mapping[int, np.ndarray], always: Iterable[str] = (), budget: int = 6000,
+        self,
+        images: Mapping[int, np.ndarray],
+        always: Iterable[str] = (),
+        budget: int = 6000,
         threshold: float = 1.5,
-    ) -> Remeasured:  # fmt: skip
+    ) -> Remeasured:
         """The back-end graph measured anew at the corrected estimate after a loop closure
         (``mgslam.frontend.remeasure``) from grey keyframe ``images``; optimize after it."""
         done = remeasure(self.edges, {**images, **self.images}, always, budget, threshold)
