@@ -12,7 +12,7 @@ from mgslam.cli.main import main
 from mgslam.data.synthetic import camera_path
 from mgslam.errors import MgslamError
 from mgslam.inspect.graph import GraphSnapshot
-from mgslam.inspect.headings import heading_report, line_angle, pair_headings
+from mgslam.inspect.headings import heading_report, line_angle, pair_headings, pose_essential
 from mgslam.trajectory import Trajectory, write_tum
 
 
@@ -27,6 +27,18 @@ def test_line_angle_ignores_the_sign() -> None:
     assert line_angle(np.array([1.0, 0, 0]), np.array([-2.0, 0, 0])) == pytest.approx(0.0)
     assert line_angle(np.array([1.0, 0, 0]), np.array([0, 0, 3.0])) == pytest.approx(90.0)
     assert line_angle(np.array([1.0, 1.0, 0]), np.array([1.0, 0, 0])) == pytest.approx(45.0)
+
+
+def test_pose_essential_holds_a_seen_point() -> None:
+    host, target = np.eye(4), np.eye(4)
+    target[:3, 3] = [0.3, -0.1, 0.2]
+    assert pose_essential(host, host) is None
+    point = np.array([0.4, -0.2, 3.0])  # world = host camera frame
+    ray_host = point / point[2]
+    in_target = point - target[:3, 3]
+    ray_target = in_target / in_target[2]
+    e = pose_essential(host, target)
+    assert e is not None and abs(ray_target @ e @ ray_host) < 1e-12
 
 
 def test_headings_of_a_synthetic_run(synthetic_run_dir: Path) -> None:

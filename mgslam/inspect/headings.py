@@ -5,9 +5,9 @@ For every (host, target) pair with enough edges, the edges' measured flows alone
 essential matrix (least median of squares, OpenCV) and so a direction of travel; the run's
 optimized poses give another. Both are compared with the ground truth's direction (the angle
 between the lines, 0-90 degrees), and the flows' Sampson distances are given under each of the
-three motions. Where the
-pair's own flows point nearer the truth than the run's poses do, the flows held the translation
-and the multi-view optimization lost it; where both are far off, the flows did not hold it.
+three motions. Where the pair's own flows point nearer the truth than the run's poses do, the
+flows held the translation and the multi-view optimization lost it; where both are far off, the
+flows did not hold it.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import cv2
 import numpy as np
 
 from mgslam.errors import MgslamError
-from mgslam.eval.epipolar import sampson_distances
 from mgslam.geometry import relative_motion, sampson_error
 from mgslam.inspect.flow_errors import ground_truth_poses
 from mgslam.inspect.graph import GraphSnapshot
@@ -37,7 +36,7 @@ class PairHeadings:
     flow_deg: np.ndarray  # (n,) the pair's own essential matrix against the ground truth
     run_deg: np.ndarray  # (n,) the run's relative pose against the ground truth
     flow_px: np.ndarray  # (n,) median Sampson distance under the pair's own essential matrix
-    run_px: np.ndarray  # (n,) ... under the run's poses
+    run_px: np.ndarray  # (n,) ... under the run's poses (NaN where they share a centre)
     gt_px: np.ndarray  # (n,) ... under the ground truth's poses
 
 
@@ -45,6 +44,19 @@ def line_angle(a: np.ndarray, b: np.ndarray) -> float:
     """Degrees (0-90) between the lines along 3-vectors ``a`` and ``b``."""
     cos = abs(float(a @ b)) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-300)
     return float(np.degrees(np.arccos(min(cos, 1.0))))
+
+
+def pose_essential(host: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    """Essential matrix ``[t]x R`` of two camera-to-world poses; None where they share a centre."""
+    r, t = relative_motion(host, target)
+    if np.linalg.norm(t) <= 1e-12 * max(1.0, float(np.abs(host[:3, 3]).max())):
+        return None
+    cross = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return cross @ r
+
+
+def _median_sampson(k: np.ndarray, e: np.ndarray | None, x1: np.ndarray, x2: np.ndarray) -> float:
+    return float("nan") if e is None else float(np.median(sampson_error(k, e, x1, x2)))
 
 
 def _flow_motion(
@@ -80,27 +92,26 @@ def pair_headings(
         edges = weighted[inverse.ravel() == index]
         if len(edges) < min_edges or host not in gt_pose or target not in gt_pose:
             continue
-        _, t_gt = relative_motion(gt_pose[host], gt_pose[target])
-        if np.linalg.norm(t_gt) <= 1e-12:
+        e_gt = pose_essential(gt_pose[host], gt_pose[target])
+        if e_gt is None:
             continue
         x1 = snap.patch_centre[snap.patch_rows(snap.edge_patch[edges])]
         x2 = snap.edge_flow[edges]
         fit = _flow_motion(k, x1, x2)
         if fit is None:
             continue
-        _, t_run = relative_motion(snap.pose(host), snap.pose(target))
-        n = len(edges)
-        run_px = sampson_distances(k, [snap.pose(host)] * n, [snap.pose(target)] * n, x1, x2)
-        gt_px = sampson_distances(k, [gt_pose[host]] * n, [gt_pose[target]] * n, x1, x2)
+        t_gt = relative_motion(gt_pose[host], gt_pose[target])[1]
+        t_run = relative_motion(snap.pose(host), snap.pose(target))[1]
+        e_run = pose_essential(snap.pose(host), snap.pose(target))
         rows.append(
             (
                 target - host,
                 float(np.linalg.norm(t_gt)),
                 line_angle(fit[1], t_gt),
-                line_angle(t_run, t_gt) if np.linalg.norm(t_run) > 0 else 90.0,
-                float(np.median(sampson_error(k, fit[0], x1, x2))),
-                float(np.nanmedian(run_px)),
-                float(np.nanmedian(gt_px)),
+                90.0 if e_run is None else line_angle(t_run, t_gt),
+                _median_sampson(k, fit[0], x1, x2),
+                _median_sampson(k, e_run, x1, x2),
+                _median_sampson(k, e_gt, x1, x2),
             )
         )
     if not rows:
@@ -121,9 +132,9 @@ def heading_report(result: PairHeadings, bins: tuple[int, ...] = GAP_BINS) -> di
             "baseline": float(np.median(result.baseline[inside])),
             "flow_deg": float(np.median(result.flow_deg[inside])),
             "run_deg": float(np.median(result.run_deg[inside])),
-            "flow_px": float(np.median(result.flow_px[inside])),
-            "run_px": float(np.median(result.run_px[inside])),
-            "gt_px": float(np.median(result.gt_px[inside])),
+            "flow_px": float(np.nanmedian(result.flow_px[inside])),
+            "run_px": float(np.nanmedian(result.run_px[inside])),
+            "gt_px": float(np.nanmedian(result.gt_px[inside])),
         }
 
     gap = np.abs(result.gap)
