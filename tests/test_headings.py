@@ -32,12 +32,13 @@ def test_line_angle_ignores_the_sign() -> None:
 def test_pose_essential_holds_a_seen_point() -> None:
     host, target = np.eye(4), np.eye(4)
     target[:3, 3] = [0.3, -0.1, 0.2]
-    assert pose_essential(host, host) is None
+    assert pose_essential(host, host)[0] is None
     point = np.array([0.4, -0.2, 3.0])  # world = host camera frame
     ray_host = point / point[2]
     in_target = point - target[:3, 3]
     ray_target = in_target / in_target[2]
-    e = pose_essential(host, target)
+    e, t = pose_essential(host, target)
+    assert np.allclose(t, -target[:3, 3])
     assert e is not None and abs(ray_target @ e @ ray_host) < 1e-12
 
 

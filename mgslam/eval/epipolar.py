@@ -13,11 +13,11 @@ import numpy as np
 from mgslam.geometry import relative_motion
 
 
-def fundamental_matrices(
-    k: np.ndarray, host_poses: np.ndarray, target_poses: np.ndarray
+def essential_matrices(
+    host_poses: np.ndarray, target_poses: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Fundamental matrices (n, 3, 3) with ``x_target^T F x_host = 0`` for camera-to-world poses
-    (n, 4, 4) of one pinhole camera ``k`` (3, 3), and the baselines (n,) between the views."""
+    """Essential matrices ``[t]x R`` (n, 3, 3) with ``b_target^T E b_host = 0`` for bearings of
+    camera-to-world poses (n, 4, 4), and the translations ``t`` (n, 3) from host to target."""
     r, t = relative_motion(  # host camera -> target camera
         np.asarray(host_poses, dtype=np.float64).reshape(-1, 4, 4),
         np.asarray(target_poses, dtype=np.float64).reshape(-1, 4, 4),
@@ -25,8 +25,17 @@ def fundamental_matrices(
     cross = np.zeros((len(t), 3, 3))
     cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
     cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    return cross @ r, t
+
+
+def fundamental_matrices(
+    k: np.ndarray, host_poses: np.ndarray, target_poses: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fundamental matrices (n, 3, 3) with ``x_target^T F x_host = 0`` for camera-to-world poses
+    (n, 4, 4) of one pinhole camera ``k`` (3, 3), and the baselines (n,) between the views."""
+    e, t = essential_matrices(host_poses, target_poses)
     k_inv = np.linalg.inv(k)
-    return k_inv.T @ (cross @ r) @ k_inv, np.linalg.norm(t, axis=1)
+    return k_inv.T @ e @ k_inv, np.linalg.norm(t, axis=1)
 
 
 def sampson_distances(

@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from mgslam.errors import MgslamError
-from mgslam.geometry import relative_motion, sampson_error
+from mgslam.eval.epipolar import essential_matrices
+from mgslam.geometry import sampson_error
 from mgslam.inspect.flow_errors import ground_truth_poses
 from mgslam.inspect.graph import GraphSnapshot
 from mgslam.trajectory import Trajectory
@@ -46,13 +47,12 @@ def line_angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(min(cos, 1.0))))
 
 
-def pose_essential(host: np.ndarray, target: np.ndarray) -> np.ndarray | None:
-    """Essential matrix ``[t]x R`` of two camera-to-world poses; None where they share a centre."""
-    r, t = relative_motion(host, target)
-    if np.linalg.norm(t) <= 1e-12 * max(1.0, float(np.abs(host[:3, 3]).max())):
-        return None
-    cross = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    return cross @ r
+def pose_essential(host: np.ndarray, target: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """Essential matrix ``[t]x R`` of two camera-to-world poses (None where they share a centre)
+    and the translation ``t`` from host to target."""
+    e, t = essential_matrices(host, target)
+    shared = np.linalg.norm(t[0]) <= 1e-12 * max(1.0, float(np.abs(host[:3, 3]).max()))
+    return (None if shared else e[0]), t[0]
 
 
 def _median_sampson(k: np.ndarray, e: np.ndarray | None, x1: np.ndarray, x2: np.ndarray) -> float:
@@ -92,7 +92,7 @@ def pair_headings(
         edges = weighted[inverse.ravel() == index]
         if len(edges) < min_edges or host not in gt_pose or target not in gt_pose:
             continue
-        e_gt = pose_essential(gt_pose[host], gt_pose[target])
+        e_gt, t_gt = pose_essential(gt_pose[host], gt_pose[target])
         if e_gt is None:
             continue
         x1 = snap.patch_centre[snap.patch_rows(snap.edge_patch[edges])]
@@ -100,9 +100,7 @@ def pair_headings(
         fit = _flow_motion(k, x1, x2)
         if fit is None:
             continue
-        t_gt = relative_motion(gt_pose[host], gt_pose[target])[1]
-        t_run = relative_motion(snap.pose(host), snap.pose(target))[1]
-        e_run = pose_essential(snap.pose(host), snap.pose(target))
+        e_run, t_run = pose_essential(snap.pose(host), snap.pose(target))
         rows.append(
             (
                 target - host,
