@@ -87,6 +87,24 @@ mapping:
   scale_threshold: 0.05      # scales above this (x median scene depth) get the L2 penalty
   scale_weight: 1.0
   prune_opacity: 0.005
+  keyframe_overlap: 0.9     # a keyframe joins the mapping window when less than this share of the
+                            # last mapping keyframe's patches falls inside it (1: every keyframe)
+  keyframe_translation: 0.1 # ... or it moved more than this (x median scene depth) from it
+  exposure: channel         # per-keyframe affine exposure of the renders: none | image | channel
+  exposure_prior: 0.01      # weight of the pull of gains (log) and biases towards identity
+  lr_exposure: 0.01
+  refine_poses: true        # keyframe poses refined by the photometric loss (tracker's as prior)
+  pose_prior: 0.1           # weight of the pull of corrections (rad; x scene depth) towards zero
+  lr_rotation: 2.0e-4       # rad per step of the pose corrections
+  lr_translation: 2.0e-4    # per step, x median scene depth
+  densify_every: 50         # final refinement: steps between clone / split / prune rounds (0: off)
+  densify_until: 0.6        # ... over this first share of its budget
+  densify_grad: 2.0e-4      # mean view-space gradient (normalized image units) that densifies
+  clone_scale: 0.01         # Gaussians smaller than this (x scene depth) are cloned, larger split
+  prune_scale: 0.5          # Gaussians larger than this (x scene depth) are removed
+  max_gaussians: 300000     # cap on the map's Gaussian count
+  max_anisotropy: 10.0      # largest / smallest scale above which the needle penalty applies
+  anisotropy_weight: 0.01   # weight of that penalty
   # learning rates: 3x SplaTAM's for quaternions and opacities; means (relative to the median
   # scene depth) and colours 12-15x SplaTAM's, scales 30x, since a CPU affords far fewer steps
   # (synthetic loop, 100-150 final steps at 1/2 resolution: 3x the former 4-5x rates +1.2 dB
@@ -102,6 +120,8 @@ mapping:
   final_fine_fraction: 0.2  # ... then this last fraction of the budget at full resolution (on
                             # the C++ compositor, dense, 150 frames: 25.46 / 25.48 dB against
                             # 25.16 / 24.67 with 0, back to back)
+  refine_lr_start: 0.5      # mgslam map: its learning rates decay from these multiples of lr_* ...
+  refine_lr_end: 0.1        # ... to these (it starts from a map without optimizer state)
   final_lr_start: 2.0       # the final refinement's learning rates decay exponentially from
   final_lr_end: 0.5         # ... these multiples of the lr_* above (built-in loop, 150 frames,
                             # 150 steps: +0.8 dB non-keyframe PSNR against constant rates)

@@ -81,7 +81,7 @@ def run_slam(
         raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
     mapping = None
     if parts.mapper is not None:
-        from mgslam.mapping.mapper import finish_map
+        from mgslam.mapping.outputs import finish_map
 
         mapping = finish_map(
             parts.mapper, tracker, out_dir, refine=not run.interrupted, progress=progress

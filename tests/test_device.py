@@ -80,16 +80,16 @@ def test_mapper_trains_with_its_threads(monkeypatch: pytest.MonkeyPatch) -> None
     """``mapping.threads`` holds for window training on a CPU (two torch threads beside the
     tracker on a busy two-core machine made steps ~10x slower), ``mapping.final_threads`` for
     the final refinement, which runs after tracking."""
-    import mgslam.mapping.mapper as mapper_module
+    import mgslam.mapping.training as training_module
 
     seen: list[int] = []
-    real = mapper_module.render
+    real = training_module.render
 
     def spy(*args: object, **kwargs: object) -> object:
         seen.append(torch.get_num_threads())
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(mapper_module, "render", spy)
+    monkeypatch.setattr(training_module, "render", spy)
     cfg = dict(load_config("default", [], [])["mapping"])
     assert cfg["threads"] == 1 and cfg["final_threads"] == 0
     cfg.update(

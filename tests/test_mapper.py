@@ -15,12 +15,14 @@ import torch
 
 from mgslam.camera import Intrinsics
 from mgslam.config import load_config
-from mgslam.mapping import mapper as mapper_module
+from mgslam.mapping import budget as budget_module
+from mgslam.mapping import training as training_module
 from mgslam.mapping.gaussians import GaussianMap
-from mgslam.mapping.mapper import Mapper, render_snapshot
+from mgslam.mapping.mapper import Mapper
 from mgslam.mapping.ply import read_ply
 from mgslam.mapping.render_sampler import RenderGuidedSampler, choose_centres
 from mgslam.mapping.seeding import patch_gaussians
+from mgslam.mapping.views import render_snapshot
 
 INTR = Intrinsics(60.0, 60.0, 39.5, 29.5, 80, 60)
 
@@ -225,9 +227,9 @@ def test_mapper_trains_from_patches_and_samples_where_it_is_worst(
     # (on a clock of its own that a step moves 0.1 s on: the bound holds on any machine)
     before = mapper.stats.final_steps
     clock = itertools.count()
-    monkeypatch.setattr(
-        mapper_module, "time", SimpleNamespace(perf_counter=lambda: next(clock) / 10)
-    )
+    fake = SimpleNamespace(perf_counter=lambda: next(clock) / 10)
+    monkeypatch.setattr(budget_module, "time", fake)
+    monkeypatch.setattr(training_module, "time", fake)
     mapper.refine(0, seconds=1.0)
     monkeypatch.undo()
     assert 0 < mapper.stats.final_steps - before <= 10

@@ -22,6 +22,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--every", type=positive_int, default=5, metavar="N", help="every N-th frame")
     p.add_argument("--json", metavar="FILE", help="also write the figures and per-frame rows")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    p.add_argument(
+        "--sheet",
+        metavar="FILE.png",
+        help="also write a contact sheet: input | render | error of a few frames between keyframes",
+    )
     p.set_defaults(func=main)
 
 
@@ -30,10 +35,12 @@ def _fmt(value: float | None, digits: int) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from mgslam.mapping.evaluation import evaluate_map, load_run
+    from mgslam.mapping.evaluation import contact_sheet, evaluate_map, load_run, write_sheet
 
     run = load_run(args.run_dir)
     result = evaluate_map(run, every=args.every, use_lpips=not args.no_lpips)
+    model = run.camera_model()
+    print(f"poses: {model['poses']}; exposure: {model['exposure']}")
     for name in ("all", "non_keyframes", "keyframes"):
         g = result[name]
         print(
@@ -44,4 +51,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"LPIPS unavailable: {result['lpips_unavailable']}", file=sys.stderr)
     if args.json:
         write_json(args.json, result)
+    if args.sheet:
+        write_sheet(args.sheet, contact_sheet(run))
+        print(f"wrote {args.sheet}")
     return 0

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from mgslam.cli.arguments import positive_int
+from mgslam.cli.arguments import positive_float, positive_int
 
 
 def _frame_range(text: str) -> tuple[int | None, int | None]:
@@ -22,16 +22,6 @@ def _frame_range(text: str) -> tuple[int | None, int | None]:
         raise argparse.ArgumentTypeError(
             f"{exc} (use A:B, A: or :B, frame ids inclusive)"
         ) from None
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive: {text!r}")
-    return value
 
 
 def register(subparsers: Any) -> None:
@@ -81,7 +71,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="PNG to write")
     p.add_argument(
         "--scale",
-        type=_positive,
+        type=positive_float,
         default=1.0,
         help="arrow length factor (default 1: true pixels; residuals are often sub-pixel)",
     )
@@ -131,7 +121,7 @@ def _ground_truth_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--max-diff",
-        type=_positive,
+        type=positive_float,
         default=0.02,
         metavar="S",
         help="largest time difference in seconds between a frame and its ground-truth pose",

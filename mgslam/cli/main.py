@@ -19,7 +19,18 @@ from typing import NoReturn
 from mgslam import __version__
 from mgslam.errors import MgslamError
 
-SUBCOMMANDS = ("run", "synth", "eval", "query", "graph", "export", "view", "render", "eval-map")
+SUBCOMMANDS = (
+    "run",
+    "synth",
+    "eval",
+    "query",
+    "graph",
+    "export",
+    "view",
+    "render",
+    "eval-map",
+    "map",
+)
 
 
 class _Parser(argparse.ArgumentParser):

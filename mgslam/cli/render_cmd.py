@@ -41,7 +41,7 @@ def main(args: argparse.Namespace) -> int:
         raise MgslamError(f"cannot create output folder: {exc.strerror}", out) from None
     indices = range(0, len(run.trajectory), args.every)
     for i in tqdm(indices, desc="rendering", unit="view", disable=args.quiet, file=sys.stderr):
-        rgb = render_pose(run, run.trajectory.poses[i])
+        rgb = render_pose(run, run.trajectory.poses[i], run.trajectory.timestamps[i])
         ok, png = cv2.imencode(".png", (rgb[:, :, ::-1] * 255 + 0.5).astype(np.uint8))
         if not ok:
             raise MgslamError("cannot encode image", out)

@@ -2,7 +2,10 @@
 
 The run folder holds ``map.ply``, ``trajectory.tum`` (every tracked frame), ``keyframes.tum`` and
 ``summary.json`` whose ``input`` entry says where the frames are (path, dataset kind, size,
-stride, calibration), so the input frames can be read again.
+stride, calibration), so the input frames can be read again. Where the mapper refined the
+keyframe poses (``keyframes_refined.tum``) and learned their exposures (``exposure.json``), a
+frame is rendered at its tracked pose moved by its nearest keyframe's correction and with that
+keyframe's exposure.
 """
 
 from __future__ import annotations
@@ -13,15 +16,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
 from mgslam.camera import Intrinsics
 from mgslam.errors import MgslamError
+from mgslam.mapping.cameras import nearest_index
 from mgslam.mapping.gaussians import MapSnapshot
 from mgslam.mapping.losses import psnr, ssim
-from mgslam.mapping.mapper import MAP_NAME, render_snapshot
+from mgslam.mapping.outputs import EXPOSURE_NAME, MAP_NAME, REFINED_KEYFRAMES_NAME
 from mgslam.mapping.ply import read_ply
+from mgslam.mapping.views import render_snapshot
 from mgslam.trajectory import Trajectory, read_tum
 
 MATCH_TOLERANCE_S = 1e-4
@@ -35,6 +41,26 @@ class MappedRun:
     intrinsics: Intrinsics
     trajectory: Trajectory
     keyframe_stamps: np.ndarray
+    corrections: list[np.ndarray]  # per keyframe: map-frame pose correction (refined @ tracked^-1)
+    gains: np.ndarray  # (K, 3) per keyframe (ones without exposure.json)
+    biases: np.ndarray  # (K, 3)
+
+    @property
+    def refined(self) -> bool:
+        return any(np.abs(c - np.eye(4)).max() > 0 for c in self.corrections)
+
+    @property
+    def exposed(self) -> bool:
+        return bool(np.any(self.gains != 1.0) or np.any(self.biases != 0.0))
+
+    def camera_model(self) -> dict[str, str]:
+        """How frames are rendered: which pose and which exposure."""
+        return {
+            "poses": "tracked, moved by the nearest keyframe's map refinement"
+            if self.refined
+            else "tracked",
+            "exposure": "the nearest keyframe's (exposure.json)" if self.exposed else "none",
+        }
 
 
 def load_run(run_dir: str | Path) -> MappedRun:
@@ -66,13 +92,41 @@ def load_run(run_dir: str | Path) -> MappedRun:
     intr = Intrinsics(fx, fy, cx, cy, int(source["width"]), int(source["height"]))
     trajectory = read_tum(root / "trajectory.tum")
     kf_path = root / "keyframes.tum"
-    keyframes = read_tum(kf_path).timestamps if kf_path.is_file() else np.zeros(0)
-    return MappedRun(root, summary, snap, intr, trajectory, keyframes)
+    kf = read_tum(kf_path) if kf_path.is_file() else Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+    corrections = [np.eye(4)] * len(kf)
+    refined_path = root / REFINED_KEYFRAMES_NAME
+    if refined_path.is_file():
+        refined = read_tum(refined_path)
+        if len(refined) == len(kf):
+            corrections = [
+                r @ np.linalg.inv(k) for r, k in zip(refined.poses, kf.poses, strict=True)
+            ]
+    gains, biases = np.ones((len(kf), 3)), np.zeros((len(kf), 3))
+    exposure_path = root / EXPOSURE_NAME
+    if exposure_path.is_file():
+        try:
+            records = json.loads(exposure_path.read_text())["keyframes"]
+            if len(records) == len(kf):
+                gains = np.array([r["gain"] for r in records], dtype=np.float64)
+                biases = np.array([r["bias"] for r in records], dtype=np.float64)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise MgslamError(f"unreadable exposures: {exc}", exposure_path) from None
+    return MappedRun(
+        root, summary, snap, intr, trajectory, kf.timestamps, corrections, gains, biases
+    )
 
 
-def render_pose(run: MappedRun, pose: np.ndarray) -> np.ndarray:
-    """The map rendered at camera-to-world ``pose``: RGB float32 (H, W, 3) in [0, 1]."""
-    return render_snapshot(run.snapshot, pose, run.intrinsics).rgb.clamp(0, 1).numpy()
+def render_pose(run: MappedRun, pose: np.ndarray, timestamp: float | None = None) -> np.ndarray:
+    """The map rendered at camera-to-world ``pose``: RGB float32 (H, W, 3) in [0, 1]. With the
+    frame's ``timestamp`` the nearest keyframe's pose correction and exposure apply."""
+    k = None
+    if timestamp is not None and len(run.keyframe_stamps):
+        k = nearest_index(run.keyframe_stamps, timestamp)
+        pose = run.corrections[k] @ pose
+    rgb = render_snapshot(run.snapshot, pose, run.intrinsics).rgb.numpy()
+    if k is not None:
+        rgb = rgb * run.gains[k].astype(np.float32) + run.biases[k].astype(np.float32)
+    return np.clip(rgb, 0.0, 1.0)
 
 
 def input_frames(run: MappedRun, every: int = 1) -> Iterator[tuple[int, Any, np.ndarray, bool]]:
@@ -120,7 +174,7 @@ def evaluate_map(run: MappedRun, every: int = 5, use_lpips: bool = True) -> dict
     metric, why = load_lpips() if use_lpips else (None, "not requested")
     rows = []
     for index, frame, pose, is_kf in input_frames(run, every):
-        rendered = torch.as_tensor(render_pose(run, pose))
+        rendered = torch.as_tensor(render_pose(run, pose, frame.timestamp))
         image = torch.as_tensor(frame.image, dtype=torch.float32) / 255.0
         row = {
             "timestamp": float(frame.timestamp),
@@ -151,6 +205,7 @@ def evaluate_map(run: MappedRun, every: int = 5, use_lpips: bool = True) -> dict
         "every": every,
         "gaussians": len(run.snapshot),
         "lpips_unavailable": why if metric is None else None,
+        **run.camera_model(),
     }
     for name, sel in groups.items():
         result[name] = {
@@ -159,3 +214,43 @@ def evaluate_map(run: MappedRun, every: int = 5, use_lpips: bool = True) -> dict
         }
     result["frames"] = rows
     return result
+
+
+def contact_sheet(run: MappedRun, count: int = 4) -> np.ndarray:
+    """Input | render | error (mean absolute difference, x4) of ``count`` frames between
+    keyframes spread over the run, as one RGB uint8 image with a row per frame."""
+    stamps = run.trajectory.timestamps
+    kf = run.keyframe_stamps
+    others = [t for t in stamps if len(kf) == 0 or np.abs(kf - t).min() > MATCH_TOLERANCE_S]
+    if not others:
+        raise MgslamError("no frame between keyframes to show", run.root)
+    pick = {float(others[int(j)]) for j in np.linspace(0, len(others) - 1, count).round()}
+    rows = []
+    for _, frame, pose, _ in input_frames(run):
+        if not any(abs(frame.timestamp - t) <= MATCH_TOLERANCE_S for t in pick):
+            continue
+        rendered = render_pose(run, pose, frame.timestamp)
+        image = frame.image.astype(np.float32) / 255.0
+        err = np.clip(np.abs(rendered - image).mean(-1) * 4.0, 0, 1)
+        heat = cv2.applyColorMap((err * 255).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1]
+        row = np.concatenate([frame.image, (rendered * 255).round().astype(np.uint8), heat], axis=1)
+        value = psnr(torch.as_tensor(rendered), torch.as_tensor(image))
+        label = f"t={frame.timestamp:.2f}s  PSNR {value:.1f} dB"
+        cv2.putText(row, label, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2)
+        rows.append(row)
+    return np.concatenate(rows, axis=0)
+
+
+def write_sheet(path: str | Path, sheet: np.ndarray, width: int = 1440) -> None:
+    """The sheet as a PNG (atomically), scaled to ``width`` pixels across."""
+    from mgslam.atomic import atomic_open
+
+    scale = min(1.0, width / sheet.shape[1])
+    if scale < 1.0:
+        size = (round(sheet.shape[1] * scale), round(sheet.shape[0] * scale))
+        sheet = cv2.resize(sheet, size, interpolation=cv2.INTER_AREA)
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(sheet[..., ::-1]))
+    if not ok:
+        raise MgslamError("cannot encode the sheet as PNG", path)
+    with atomic_open(path, "wb") as handle:
+        handle.write(data.tobytes())

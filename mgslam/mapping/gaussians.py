@@ -119,6 +119,17 @@ class GaussianMap:
         made_by = torch.full((n,), int(anchor), dtype=torch.long, device=dev)
         self.anchor = torch.cat([self.anchor, made_by])
 
+    def add_raw(self, params: Mapping[str, Tensor], anchor: int) -> None:
+        """Append Gaussians given as raw parameters (``PARAMS``, as ``save_ply`` writes them)."""
+        n = len(params["means"])
+        for k in PARAMS:
+            v = params[k].to(self.device).float()
+            self.params[k] = torch.cat([self.params[k].detach(), v])
+            self._m[k] = torch.cat([self._m[k], torch.zeros_like(v)])
+            self._v[k] = torch.cat([self._v[k], torch.zeros_like(v)])
+        made_by = torch.full((n,), int(anchor), dtype=torch.long, device=self.device)
+        self.anchor = torch.cat([self.anchor, made_by])
+
     def keep(self, mask: Tensor) -> int:
         """Keep only the Gaussians where ``mask``; returns how many were removed."""
         removed = int((~mask).sum())
@@ -129,6 +140,15 @@ class GaussianMap:
                 self._v[k] = self._v[k][mask]
             self.anchor = self.anchor[mask]
         return removed
+
+    def duplicate(self, mask: Tensor) -> None:
+        """Append copies of the Gaussians where ``mask`` (same anchors, fresh Adam moments)."""
+        for k in PARAMS:
+            v = self.params[k].detach()
+            self.params[k] = torch.cat([v, v[mask]])
+            self._m[k] = torch.cat([self._m[k], torch.zeros_like(v[mask])])
+            self._v[k] = torch.cat([self._v[k], torch.zeros_like(v[mask])])
+        self.anchor = torch.cat([self.anchor, self.anchor[mask]])
 
     def prune(self, min_opacity: float) -> int:
         """Remove Gaussians whose opacity fell below ``min_opacity``."""

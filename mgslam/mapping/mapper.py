@@ -22,7 +22,6 @@ only says "several iterations").
 from __future__ import annotations
 
 import queue
-import sys
 import threading
 import time
 from collections.abc import Mapping
@@ -32,44 +31,19 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from mgslam.camera import Intrinsics
 from mgslam.device import torch_threads
+from mgslam.mapping.budget import Budget
+from mgslam.mapping.cameras import CameraParams
+from mgslam.mapping.density import DensityConfig, DensityControl
 from mgslam.mapping.gaussians import GaussianMap, MapSnapshot
-from mgslam.mapping.losses import photometric_loss, psnr, scale_penalty
-from mgslam.mapping.rasterizer import RenderOutput, render
+from mgslam.mapping.rasterizer import RenderOutput
 from mgslam.mapping.seeding import grid_seeds, patch_gaussians, window_depth_samples
+from mgslam.mapping.training import MapTraining
+from mgslam.mapping.views import View, covisible_share, render_snapshot, scaled_intrinsics
 
 SPLATAM_LRS = ("lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_colours")
-
-
-def scaled_intrinsics(intr: Intrinsics, factor: int) -> Intrinsics:
-    """Intrinsics of the image downscaled by an integer ``factor`` (1: unchanged)."""
-    if factor <= 1:
-        return intr
-    return intr.resized(intr.width // factor, intr.height // factor)
-
-
-def view_matrix(pose: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
-    """World-to-camera 4x4 of a camera-to-world pose."""
-    inv = np.linalg.inv(np.asarray(pose, dtype=np.float64))
-    return torch.as_tensor(inv, dtype=torch.float32, device=device)
-
-
-def render_snapshot(
-    snap: MapSnapshot, pose: np.ndarray, intr: Intrinsics, background: torch.Tensor | None = None
-) -> RenderOutput:
-    """Render a map snapshot at camera-to-world ``pose`` (no gradients), on its device."""
-    dev = snap.means.device
-    if background is not None:
-        background = background.to(dev)
-    with torch.no_grad():
-        return render(
-            snap.means, snap.quats, snap.scales, snap.opacities, snap.colours,
-            view_matrix(pose, dev), torch.as_tensor(intr.K, dtype=torch.float32, device=dev),
-            intr.width, intr.height, background,
-        )  # fmt: skip
 
 
 @dataclass
@@ -80,15 +54,6 @@ class _Job:
     centres: np.ndarray  # (n, 2) patch centres
     inv_depths: np.ndarray  # (n,)
     poses: dict[int, np.ndarray]  # current estimates of every keyframe so far, this one included
-
-
-@dataclass
-class _View:
-    frame: int
-    timestamp: float
-    images: dict[int, torch.Tensor]  # downscale factor -> (H, W, 3) float in [0, 1]
-    patch_xy: np.ndarray
-    patch_depth: np.ndarray  # z-depth of its patches (camera frame)
 
 
 @dataclass
@@ -107,10 +72,11 @@ class MapperStats:
     final_s: float = 0.0
     final_steps: int = 0
     keyframe_psnr: float | None = None
+    mapping_keyframes: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-class Mapper:
+class Mapper(MapTraining):
     """Builds and trains the Gaussian map from confirmed keyframes (see module docstring)."""
 
     def __init__(
@@ -126,11 +92,31 @@ class Mapper:
         self.rng = np.random.default_rng(seed)
         self.device = torch.device(device)
         self.map = GaussianMap({}, device=self.device)
-        self.views: list[_View] = []
+        self.views: list[View] = []
         self.poses: dict[int, np.ndarray] = {}
         self.scene_depth: float | None = None
         self.stats = MapperStats()
         self.background = torch.zeros(3, device=self.device)
+        c = self.cfg
+        self.cameras = CameraParams(
+            exposure=str(c.get("exposure", "none")),
+            refine_poses=bool(c.get("refine_poses", False)),
+            lr_exposure=float(c.get("lr_exposure", 0.01)),
+            lr_rotation=float(c.get("lr_rotation", 1e-3)),
+            lr_translation=float(c.get("lr_translation", 1e-3)),
+            device=self.device,
+        )
+        self.density = DensityControl(
+            DensityConfig(
+                grad_threshold=float(c.get("densify_grad", 2e-4)),
+                clone_scale=float(c.get("clone_scale", 0.01)),
+                max_scale=float(c.get("prune_scale", 0.5)),
+                max_anisotropy=float(c.get("max_anisotropy", 20.0)),
+                min_opacity=float(c["prune_opacity"]),
+                cap=int(c.get("max_gaussians", 300_000)),
+            ),
+            torch.Generator().manual_seed(seed),
+        )
         self._lock = threading.Lock()
         self._queue: queue.Queue[_Job | None] = queue.Queue()
         self._error: BaseException | None = None
@@ -180,6 +166,38 @@ class Mapper:
             self._queue.put(job)
             self.stats.max_queue = max(self.stats.max_queue, self._queue.qsize())
 
+    def add_view(
+        self,
+        frame: int,
+        timestamp: float,
+        image: np.ndarray,
+        centres: np.ndarray,
+        inv_depths: np.ndarray,
+        pose: np.ndarray,
+        seed: bool = True,
+    ) -> None:
+        """Add a keyframe directly (no worker, no training): with ``seed`` its Gaussians as a
+        tracked keyframe would make them, else only the view to train on."""
+        job = _Job(frame, timestamp, np.asarray(image), centres, inv_depths, {frame: pose})
+        if seed:
+            self._update_poses(job.poses)
+            self._add_keyframe(job)
+            return
+        self.poses[frame] = np.asarray(pose, dtype=np.float64)
+        ok = np.isfinite(inv_depths) & (inv_depths > 1e-6)
+        if self.scene_depth is None and ok.any():
+            self.set_scene_depth(float(np.median(1.0 / inv_depths[ok])))
+        self.views.append(
+            View(frame, timestamp, self._images(job.image), centres[ok], 1.0 / inv_depths[ok])
+        )
+        self.cameras.add(frame, timestamp)
+
+    def set_scene_depth(self, depth: float) -> None:
+        """The median scene depth that scales learning rates and thresholds."""
+        self.scene_depth = float(depth)
+        self.cameras.unit = self.scene_depth
+        self._set_learning_rates()
+
     def finish(self, poses: Mapping[int, np.ndarray] | None = None, progress: bool = False) -> None:
         """Wait for the queue, take the final poses, refine over all keyframes, prune."""
         if self._thread is not None:
@@ -222,9 +240,19 @@ class Mapper:
         s = self.stats
         s.gaussians = len(self.map)
         s.keyframes = len(self.views)
+        s.mapping_keyframes = sum(v.mapping for v in self.views)
         out = {k: v for k, v in s.__dict__.items() if k != "extra"}
+        out["density"] = dict(self.density.stats.__dict__)
+        out["exposure"] = self.cameras.exposure_mode
+        out["refine_poses"] = self.cameras.refine_poses
         out.update(s.extra)
         return out
+
+    def refined_poses(self) -> dict[int, np.ndarray]:
+        """Each keyframe's camera-to-world pose with the map's correction applied."""
+        return {
+            v.frame: self.cameras.refined_pose(v.frame, self.poses[v.frame]) for v in self.views
+        }
 
     # worker -----------------------------------------------------------------------------------
     def _raise_worker_error(self) -> None:
@@ -270,14 +298,14 @@ class Mapper:
         self.poses.update({k: np.asarray(v, dtype=np.float64) for k, v in poses.items()})
 
     def _resize(self, image: np.ndarray, factor: int) -> torch.Tensor:
-        """RGB uint8 image at 1/``factor`` resolution as (H, W, 3) float in [0, 1]."""
+        """RGB uint8 image at 1/``factor`` resolution as an (H, W, 3) uint8 tensor."""
         intr = scaled_intrinsics(self.intr, factor)
         img = (
             image
             if factor <= 1
             else cv2.resize(image, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
         )
-        return torch.as_tensor(img, dtype=torch.float32, device=self.device) / 255.0
+        return torch.as_tensor(np.ascontiguousarray(img), dtype=torch.uint8, device=self.device)
 
     def _images(self, image: np.ndarray) -> dict[int, torch.Tensor]:
         c = self.cfg
@@ -290,25 +318,48 @@ class Mapper:
         if self.scene_depth is None and ok.any():
             self.scene_depth = float(np.median(1.0 / job.inv_depths[ok]))
             self._set_learning_rates()
-        view = _View(
+        view = View(
             job.frame,
             job.timestamp,
             self._images(job.image),
             job.centres[ok],
             1.0 / job.inv_depths[ok],
         )
-        means, scales, colours = patch_gaussians(
-            job.centres, job.inv_depths, pose, self.intr, job.image
-        )
-        seeds = self._grid_seeds(job, view, pose)
-        with self._lock:
-            self.map.add(means, scales, colours, job.frame)
-            self.map.add(*seeds, job.frame)
-        self.stats.patch_gaussians += len(means)
-        self.stats.seed_gaussians += len(seeds[0])
+        view.mapping = self._is_mapping_keyframe(view, pose)
+        self.cameras.add(job.frame, job.timestamp)
+        self.cameras.unit = self.scene_depth or 1.0
+        if view.mapping:
+            means, scales, colours = patch_gaussians(
+                job.centres, job.inv_depths, pose, self.intr, job.image
+            )
+            seeds = self._grid_seeds(job, view, pose)
+            with self._lock:
+                self.map.add(means, scales, colours, job.frame)
+                self.map.add(*seeds, job.frame)
+            self.stats.patch_gaussians += len(means)
+            self.stats.seed_gaussians += len(seeds[0])
         self.views.append(view)
 
-    def _grid_seeds(self, job: _Job, view: _View, pose: np.ndarray) -> tuple:
+    def _mapping_views(self) -> list[View]:
+        return [v for v in self.views if v.mapping]
+
+    def _is_mapping_keyframe(self, view: View, pose: np.ndarray) -> bool:
+        """A keyframe the map learns from in its window: one that sees enough the last mapping
+        keyframe did not (its patches' share inside this view below ``keyframe_overlap``), or
+        moved more than ``keyframe_translation`` x the scene depth from it."""
+        overlap_max = float(self.cfg.get("keyframe_overlap", 1.0))
+        mapping = self._mapping_views()
+        if not mapping or overlap_max >= 1.0:
+            return True
+        last = mapping[-1]
+        last_pose = self.poses[last.frame]
+        moved = np.linalg.norm(pose[:3, 3] - last_pose[:3, 3])
+        if moved > float(self.cfg.get("keyframe_translation", 0.1)) * (self.scene_depth or 1.0):
+            return True
+        share = covisible_share(last.patch_xy, last.patch_depth, last_pose, pose, self.intr)
+        return share < overlap_max
+
+    def _grid_seeds(self, job: _Job, view: View, pose: np.ndarray) -> tuple:
         stride, window = int(self.cfg["seed_stride"]), int(self.cfg["window"])
         empty = (torch.zeros(0, 3),) * 3
         if stride <= 0 or self.cfg.get("mode", "dense") == "paper":
@@ -320,13 +371,16 @@ class Mapper:
             f = self._seed_factor()
             intr = scaled_intrinsics(self.intr, f)
             out = render_snapshot(self.snapshot(), pose, intr, self.background)
-            err = (out.rgb - view.images[f]).abs().mean(-1)
+            err = (self.cameras.expose(out.rgb, view.frame) - view.image(f)).abs().mean(-1)
             bad = (out.alpha < self.cfg["seed_alpha"]) | (err > self.cfg["seed_error"])
             bad = bad.cpu().numpy()
             rows = np.minimum(np.arange(h) // f, bad.shape[0] - 1)
             cols = np.minimum(np.arange(w) // f, bad.shape[1] - 1)
             wanted = bad[rows[:, None], cols[None, :]]
-        others = [(v.patch_xy, v.patch_depth, self.poses[v.frame]) for v in self.views[-window:]]
+        others = [
+            (v.patch_xy, v.patch_depth, self.poses[v.frame])
+            for v in self._mapping_views()[-window:]
+        ]
         xy, depth = window_depth_samples(view.patch_xy, view.patch_depth, pose, others, self.intr)
         ratio = float(self.cfg.get("seed_depth_ratio", 0.0))
         return grid_seeds(job.image, pose, self.intr, xy, depth, wanted, stride, ratio)
@@ -346,152 +400,10 @@ class Mapper:
 
     # training ---------------------------------------------------------------------------------
     def _train_window(self) -> None:
-        window = self.views[-int(self.cfg["window"]) :]
+        window = self._mapping_views()[-int(self.cfg["window"]) :]
         steps = int(self.cfg["iterations"])
         if not window or steps <= 0:
             return
-        self._optimize(window, steps, int(self.cfg["train_downscale"]))
+        self._optimize(window, int(self.cfg["train_downscale"]), Budget(steps).phase(1.0))
         self.stats.window_updates += 1
         self.stats.window_steps += steps
-
-    def refine(self, iterations: int, seconds: float = 0.0, progress: bool = False) -> None:
-        """Final refinement over random keyframes of the whole map, coarse to fine.
-
-        The budget is ``seconds`` of wall time when positive, else ``iterations`` steps. The
-        first ``1 - final_fine_fraction`` of it trains at 1/``final_downscale`` resolution, the
-        rest at full resolution. The learning rates decay exponentially over the whole budget, from
-        ``final_lr_start`` to ``final_lr_end`` times the configured ones.
-        """
-        if not self.views or (iterations <= 0 and seconds <= 0):
-            return
-        t = time.perf_counter()
-        fine = float(self.cfg.get("final_fine_fraction", 1.0))
-        coarse = int(self.cfg["final_downscale"])
-        phases = [(coarse, 1.0 - fine), (1, fine)] if coarse > 1 else [(1, 1.0)]
-        bar = tqdm(
-            total=round(seconds) if seconds > 0 else iterations,
-            desc="map refinement",
-            unit="s" if seconds > 0 else "step",
-            disable=not progress,
-            file=sys.stderr,
-        )
-        lr_start = float(self.cfg.get("final_lr_start", 1.0))
-        ratio = float(self.cfg.get("final_lr_end", 1.0)) / lr_start
-        done, spent = 0, 0.0
-        with torch_threads(self._threads("final_threads")):  # tracking has ended
-            for factor, share in phases:
-                if share <= 0:
-                    continue
-                # this phase's share of the whole budget's exponential decay
-                decay = (lr_start * ratio**spent, lr_start * ratio ** (spent + share))
-                spent += share
-                if seconds > 0:
-                    done += self._optimize(self.views, None, factor, bar, seconds * share, decay)
-                else:
-                    steps = round(iterations * share)
-                    done += self._optimize(self.views, steps, factor, bar, decay=decay)
-            bar.close()
-            self.stats.final_s += time.perf_counter() - t
-            self.stats.final_steps += done
-            self.stats.keyframe_psnr = self.keyframe_psnr()
-
-    def _optimize(
-        self,
-        views: list[_View],
-        steps: int | None,
-        downscale: int,
-        bar: Any = None,
-        seconds: float | None = None,
-        decay: tuple[float, float] = (1.0, 1.0),
-    ) -> int:
-        """Train on random ``views`` for ``steps`` steps or ``seconds`` of wall time, the learning
-        rates times a factor going exponentially from ``decay[0]`` to ``decay[1]`` over them;
-        returns the number of steps taken."""
-        intr = scaled_intrinsics(self.intr, downscale)
-        K = torch.as_tensor(intr.K, dtype=torch.float32, device=self.device)  # noqa: N806
-        c = self.cfg
-        unit = self.scene_depth or 1.0
-        order: list[int] = []
-        start = time.perf_counter()
-        last = start
-        done = 0
-        while len(self.map) and (steps is None or done < steps):
-            if seconds is not None and time.perf_counter() - start >= seconds:
-                break
-            if not order:
-                order = list(self.rng.permutation(len(views)))
-            view = views[order.pop()]
-            params = self.map.leaves()
-            act = self.map.activated(params)
-            out = render(
-                **act,
-                viewmat=view_matrix(self.poses[view.frame], self.device),
-                K=K,
-                width=intr.width,
-                height=intr.height,
-                background=self.background,
-            )
-            loss = photometric_loss(out.rgb, view.images[downscale], c["ssim_weight"])
-            loss = loss + c["scale_weight"] * scale_penalty(
-                act["scales"], c["scale_threshold"] * unit, unit
-            )
-            loss.backward()
-            progress = (time.perf_counter() - start) / seconds if seconds else done / (steps or 1)
-            with self._lock:
-                self.map.step(decay[0] * (decay[1] / decay[0]) ** min(progress, 1.0))
-            done += 1
-            if bar is not None:
-                now = time.perf_counter()
-                bar.update(now - last if seconds is not None else 1)
-                last = now
-        with self._lock:
-            self.stats.pruned += self.map.prune(c["prune_opacity"])
-        return done
-
-    def keyframe_psnr(self, downscale: int = 4, most: int = 8) -> float | None:
-        """Mean PSNR of the map rendered at (at most ``most``, evenly spread) keyframes it was
-        trained on, at 1/``downscale`` resolution."""
-        if not self.views or len(self.map) == 0:
-            return None
-        snap = self.snapshot()
-        intr = scaled_intrinsics(self.intr, downscale)
-        pick = np.unique(np.linspace(0, len(self.views) - 1, min(most, len(self.views))).round())
-        values = []
-        for i in pick.astype(int):
-            view = self.views[i]
-            image = view.images.get(downscale)
-            if image is None:
-                image = self._images_at(view, downscale)
-            out = render_snapshot(snap, self.poses[view.frame], intr, self.background)
-            values.append(psnr(out.rgb.clamp(0, 1), image))
-        return float(np.mean(values))
-
-    def _images_at(self, view: _View, factor: int) -> torch.Tensor:
-        full = (view.images[1].cpu().numpy() * 255).round().astype(np.uint8)
-        return self._resize(full, factor)
-
-
-MAP_NAME = "map.ply"
-
-
-def finish_map(
-    mapper: Mapper, tracker: Any, out_dir: Any, refine: bool = True, progress: bool = False
-) -> dict[str, Any]:
-    """End of tracking: final poses, final refinement, ``map.ply``; returns the mapping stats.
-
-    Call after ``tracker.finish()`` (and the loop closer's last optimization).
-    """
-    from pathlib import Path
-
-    t = time.perf_counter()
-    poses = tracker.keyframe_poses(sorted(set(mapper._submitted) & set(tracker.graph.frames)))
-    if not refine:
-        mapper.cfg["final_iterations"] = 0
-        mapper.cfg["final_seconds"] = 0.0
-    mapper.finish(poses if tracker.initialized else None, progress=progress)
-    stats = mapper.summary()
-    stats["finish_s"] = time.perf_counter() - t
-    if len(mapper.map):
-        mapper.save(str(Path(out_dir) / MAP_NAME))
-        stats["map"] = MAP_NAME
-    return stats
