@@ -319,26 +319,39 @@ BAD_INPUT: list[BadInput] = [
     # mgslam synth
     BadInput(
         "synth: output folder not empty",
-        lambda i: (["synth", str(_mkdir(i.path("full"), {"x.txt": "x"})), "--quiet"], "full"),
+        lambda i: (
+            ["synth", "--out", str(_mkdir(i.path("full"), {"x.txt": "x"})), "--quiet"],
+            "full",
+        ),
     ),
     BadInput(
         "synth: unwritable output folder",
-        lambda i: (["synth", str(i.unwritable() / "seq"), "--quiet"], str(i.unwritable())),
+        lambda i: (["synth", "--out", str(i.unwritable() / "seq"), "--quiet"], str(i.unwritable())),
     ),
     BadInput(
         "synth: nonexistent --path file",
-        lambda i: (["synth", str(i.path("s")), "--path", str(i.path("nope.tum"))], "nope.tum"),
+        lambda i: (
+            ["synth", "--out", str(i.path("s")), "--path", str(i.path("nope.tum"))],
+            "nope.tum",
+        ),
     ),
     BadInput(
         "synth: malformed --path file",
-        lambda i: (["synth", str(i.path("s")), "--path", str(i.text("p.tum", "1 2\n"))], "p.tum"),
+        lambda i: (
+            ["synth", "--out", str(i.path("s")), "--path", str(i.text("p.tum", "1 2\n"))],
+            "p.tum",
+        ),
     ),
-    BadInput("synth: --frames 1", lambda i: (["synth", str(i.path("s")), "--frames", "1"], "1")),
+    BadInput(
+        "synth: --frames 1", lambda i: (["synth", "--out", str(i.path("s")), "--frames", "1"], "1")
+    ),
     BadInput(
         "synth: --frames not a number",
-        lambda i: (["synth", str(i.path("s")), "--frames", "many"], "--frames"),
+        lambda i: (["synth", "--out", str(i.path("s")), "--frames", "many"], "--frames"),
     ),
-    BadInput("synth: --rate 0", lambda i: (["synth", str(i.path("s")), "--rate", "0"], "rate")),
+    BadInput(
+        "synth: --rate 0", lambda i: (["synth", "--out", str(i.path("s")), "--rate", "0"], "rate")
+    ),
     # mgslam eval
     BadInput(
         "eval: nonexistent file",
@@ -384,37 +397,40 @@ BAD_INPUT: list[BadInput] = [
     ),
     BadInput(
         "export: nonexistent run",
-        lambda i: (["export", "tum", str(i.path("r")), str(i.path("t"))], "r"),
+        lambda i: (["export", "tum", str(i.path("r")), "--out", str(i.path("t"))], "r"),
     ),
     BadInput(
         "export: corrupt graph.npz",
-        lambda i: (["export", "ply", str(_npz_garbage(i, False)), str(i.path("p"))], "graph.npz"),
+        lambda i: (
+            ["export", "ply", str(_npz_garbage(i, False)), "--out", str(i.path("p"))],
+            "graph.npz",
+        ),
     ),
     BadInput(
         "export: colmap into a non-empty folder",
         lambda i: (
-            ["export", "colmap", str(i.run_dir()), str(_mkdir(i.path("c"), {"x": "x"}))],
+            ["export", "colmap", str(i.run_dir()), "--out", str(_mkdir(i.path("c"), {"x": "x"}))],
             "c",
         ),
     ),
     BadInput(
         "export: ply into unwritable folder",
         lambda i: (
-            ["export", "ply", str(i.run_dir()), str(i.unwritable() / "p.ply")],
+            ["export", "ply", str(i.run_dir()), "--out", str(i.unwritable() / "p.ply")],
             str(i.unwritable()),
         ),
     ),
     BadInput(
         "export: tum into unwritable folder",
         lambda i: (
-            ["export", "tum", str(i.run_dir()), str(i.unwritable() / "t.tum")],
+            ["export", "tum", str(i.run_dir()), "--out", str(i.unwritable() / "t.tum")],
             str(i.unwritable()),
         ),
     ),
     BadInput(
         "export: run without trajectory",
         lambda i: (
-            ["export", "kitti", str(i.run_copy(("trajectory.tum",))), str(i.path("k"))],
+            ["export", "kitti", str(i.run_copy(("trajectory.tum",))), "--out", str(i.path("k"))],
             "trajectory.tum",
         ),
     ),

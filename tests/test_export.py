@@ -34,7 +34,7 @@ def _cam_from_world(image: pycolmap.Image) -> np.ndarray:
 
 def test_colmap_export_reads_back(run_dir: Path, snap: GraphSnapshot, tmp_path: Path) -> None:
     out = tmp_path / "colmap"
-    assert main(["export", "colmap", str(run_dir), str(out)]) == 0
+    assert main(["export", "colmap", str(run_dir), "--out", str(out)]) == 0
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
     assert rec.num_images() == rec.num_reg_images() == len(snap.frames)
     camera = rec.cameras[1]
@@ -53,13 +53,13 @@ def test_colmap_export_reads_back(run_dir: Path, snap: GraphSnapshot, tmp_path: 
     assert min(p.track.length() for p in rec.points3D.values()) >= 2
     assert rec.compute_mean_reprojection_error() < 1.0
     # a non-empty folder is refused unless --overwrite
-    assert main(["export", "colmap", str(run_dir), str(out)]) == 2
-    assert main(["export", "colmap", str(run_dir), str(out), "--overwrite"]) == 0
+    assert main(["export", "colmap", str(run_dir), "--out", str(out)]) == 2
+    assert main(["export", "colmap", str(run_dir), "--out", str(out), "--overwrite"]) == 0
 
 
 def test_ply_export(run_dir: Path, snap: GraphSnapshot, tmp_path: Path) -> None:
     out = tmp_path / "points.ply"
-    assert main(["export", "ply", str(run_dir), str(out)]) == 0
+    assert main(["export", "ply", str(run_dir), "--out", str(out)]) == 0
     cloud = o3d.io.read_point_cloud(str(out))
     rows = snap.observed_patches()
     expected = snap.world_points(rows)
@@ -73,7 +73,7 @@ def test_ply_export(run_dir: Path, snap: GraphSnapshot, tmp_path: Path) -> None:
 def test_trajectory_exports(run_dir: Path, snap: GraphSnapshot, tmp_path: Path, fmt: str) -> None:
     tracked = read_tum(run_dir / "trajectory.tum")
     out = tmp_path / f"traj.{fmt}"
-    args = ["export", fmt, str(run_dir), str(out)]
+    args = ["export", fmt, str(run_dir), "--out", str(out)]
     times = tmp_path / "times.txt"
     assert main(args + (["--times", str(times)] if fmt == "kitti" else [])) == 0
     readers = {"kitti": lambda f: read_kitti(f), "euroc": read_euroc_csv, "tum": read_tum}
@@ -81,12 +81,13 @@ def test_trajectory_exports(run_dir: Path, snap: GraphSnapshot, tmp_path: Path, 
     assert len(back) == len(tracked) > len(snap.frames)
     np.testing.assert_allclose(back.positions, tracked.positions, atol=1e-6)
     np.testing.assert_allclose(back.timestamps, tracked.timestamps, atol=1e-6)
-    assert main(["export", fmt, str(run_dir), str(out), "--keyframes"]) == 0
+    assert main(["export", fmt, str(run_dir), "--out", str(out), "--keyframes"]) == 2  # exists
+    assert main(["export", fmt, str(run_dir), "--out", str(out), "--keyframes", "--overwrite"]) == 0
     keyframes = readers[fmt](out)
     assert len(keyframes) == len(snap.frames)
     np.testing.assert_allclose(keyframes.positions, snap.poses[:, :3, 3], atol=1e-6)
 
 
 def test_export_of_a_missing_run(tmp_path: Path, capsys) -> None:
-    assert main(["export", "ply", str(tmp_path / "nope"), str(tmp_path / "x.ply")]) == 2
+    assert main(["export", "ply", str(tmp_path / "nope"), "--out", str(tmp_path / "x.ply")]) == 2
     assert "nope" in capsys.readouterr().err

@@ -97,7 +97,8 @@ def test_flow_errors_command(synthetic_run_dir: Path, tmp_path: Path, capsys) ->
     out = capsys.readouterr().out
     assert "from their epipolar lines" in out and "rank correlation" in out
     assert (
-        main(["graph", "flow-errors", str(synthetic_run_dir), "--gt", str(gt_file), "--json"]) == 0
+        main(["graph", "flow-errors", str(synthetic_run_dir), "--gt", str(gt_file), "--json", "-"])
+        == 0
     )
     report = json.loads(capsys.readouterr().out)
     assert report["edges"] == GraphSnapshot.load(synthetic_run_dir).num_edges

@@ -69,7 +69,7 @@ def test_headings_command(synthetic_run_dir: Path, tmp_path: Path, capsys) -> No
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[1].split()[:3] == ["frame", "gap", "pairs"] and lines[-1].startswith("all")
     run = str(synthetic_run_dir)
-    assert main(["graph", "headings", run, "--gt", str(gt_file), "--json"]) == 0
+    assert main(["graph", "headings", run, "--gt", str(gt_file), "--json", "-"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["all"]["pairs"] > 10 and report["bins"][0]["gaps"] == [1, 1]
     # too many edges asked of each pair: one line, exit status 2

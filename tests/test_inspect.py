@@ -151,7 +151,7 @@ def test_load_snapshot_errors_name_the_file(tmp_path: Path, snap: GraphSnapshot)
 
 
 def test_graph_summary_json(run_dir: Path, snap: GraphSnapshot, capsys) -> None:
-    assert main(["graph", "summary", str(run_dir), "--json"]) == 0
+    assert main(["graph", "summary", str(run_dir), "--json", "-"]) == 0
     s = json.loads(capsys.readouterr().out)
     v = s["variables"]
     assert v["poses"] == len(snap.frames) + len(snap.dropped_frames)
@@ -234,14 +234,17 @@ def test_graph_residuals(run_dir: Path, snap: GraphSnapshot, tmp_path: Path, cap
     counted = int(capsys.readouterr().out.split("(")[1].split()[0])
     assert counted == int(np.sum(snap.edge_target == frame)) > 0
     dropped = int(snap.dropped_frames[0]) if len(snap.dropped_frames) else 10**6
-    assert main(["graph", "residuals", str(run_dir), str(dropped), "--out", str(out)]) == 2
+    assert main(["graph", "residuals", str(run_dir), str(frame), "--out", str(out)]) == 2
+    assert "use --overwrite" in capsys.readouterr().err
+    again = [str(run_dir), str(dropped), "--out", str(out), "--overwrite"]
+    assert main(["graph", "residuals", *again]) == 2
     assert "not a keyframe" in capsys.readouterr().err
     # a missing image: one line says so and the arrows go on a grey canvas
     a = dict(snap.arrays)
     a["frame_path"] = np.array([str(tmp_path / "gone.png")] * len(snap.frames))
     npz = tmp_path / "graph.npz"
     np.savez(npz, **a)
-    assert main(["graph", "residuals", str(npz), str(frame), "--out", str(out)]) == 0
+    assert main(["graph", "residuals", str(npz), str(frame), "--out", str(out), "--overwrite"]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing" in err[0] and "gone.png" in err[0]
 
@@ -259,5 +262,5 @@ def test_view_without_rerun_says_how_to_install(run_dir: Path, monkeypatch, caps
 def test_view_saves_a_recording(run_dir: Path, tmp_path: Path) -> None:
     pytest.importorskip("rerun", reason="rerun-sdk (the optional 'view' extra) is not installed")
     out = tmp_path / "run.rrd"
-    assert main(["view", str(run_dir), "--save", str(out)]) == 0
+    assert main(["view", str(run_dir), "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000

@@ -360,7 +360,18 @@ def test_cached_sequence_renders_once_and_repairs(
 
 def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
-    argv = ["synth", str(out), "--frames", "3", "--width", "32", "--height", "24", "--quiet"]
+    argv = [
+        "synth",
+        "--out",
+        str(out),
+        "--frames",
+        "3",
+        "--width",
+        "32",
+        "--height",
+        "24",
+        "--quiet",
+    ]
     assert main(argv + ["--path", "line", "--seed", "3", "--rate", "10"]) == 0
     printed = capsys.readouterr().out
     assert str(out) in printed and "3 frames" in printed

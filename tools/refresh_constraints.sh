@@ -20,8 +20,8 @@ vpy="$work/venv/bin/python"
 
 echo "refresh: installing the newest allowed versions into $work/venv" >&2
 "$vpy" -m pip install -q --upgrade pip
-# torch as tools/setup.sh installs it: pinned in pyproject.toml (these builds lie on this machine)
-torch_pins=$(grep -oE '"torch(vision)?==[^"]+"' pyproject.toml | tr -d '"')
+# torch as tools/setup.sh installs it: the pair constraints.txt pins (these builds lie on this machine)
+torch_pins=$(grep -E "^torch(vision)?==" constraints.txt)
 # shellcheck disable=SC2086
 "$vpy" -m pip install -q $torch_pins
 "$vpy" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test]"

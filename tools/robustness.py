@@ -5,7 +5,7 @@ status is 1 when a case fails.
     nice -n 10 .venv/bin/python tools/robustness.py                 # everything but the long run
     nice -n 10 .venv/bin/python tools/robustness.py --only bad-input
     nice -n 10 .venv/bin/python tools/robustness.py --only long --long-seq DIR   # a TUM folder,
-        # e.g. `mgslam synth DIR --frames 3000 --width 160 --height 120`
+        # e.g. `mgslam synth --out DIR --frames 3000 --width 160 --height 120`
 
 The cases live in tests/reliability_cases.py (tests/test_reliability.py runs them one test
 each); this tool is the command line over them.

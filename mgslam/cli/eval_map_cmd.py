@@ -6,22 +6,25 @@ import argparse
 import sys
 from typing import Any
 
-from mgslam.atomic import write_json
-from mgslam.cli.arguments import positive_int
+from mgslam.cli import arguments as cli
 
 
 def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
+    p = cli.add_command(
+        subparsers,
         "eval-map",
         help="rendering quality (PSNR, SSIM, LPIPS) of a run's map against the input frames",
         description="Render the run's map.ply at the estimated pose of every N-th tracked frame "
         "(keyframes and the others) and compare with the input image. LPIPS needs the lpips "
         "package and its AlexNet weights; without them it is reported unavailable.",
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
-    p.add_argument("--every", type=positive_int, default=5, metavar="N", help="every N-th frame")
-    p.add_argument("--json", metavar="FILE", help="also write the figures and per-frame rows")
+    cli.add_run_folder(p, "run_dir")
+    p.add_argument(
+        "--every", type=cli.positive_int, default=5, metavar="N", help="every N-th frame"
+    )
+    cli.add_json(p, "the figures and per-frame rows")
     p.add_argument("--no-lpips", action="store_true", help="skip LPIPS")
+    cli.add_output_flags(p, quiet="no 'wrote' lines")
     p.set_defaults(func=main)
 
 
@@ -32,9 +35,10 @@ def _fmt(value: float | None, digits: int) -> str:
 def main(args: argparse.Namespace) -> int:
     from mgslam.mapping.evaluation import evaluate_map, load_run
 
+    cli.claim_outputs(args, args.json)
     run = load_run(args.run_dir)
     result = evaluate_map(run, every=args.every, use_lpips=not args.no_lpips)
-    for name in ("all", "non_keyframes", "keyframes"):
+    for name in ("all", "non_keyframes", "keyframes") if args.json != cli.STDOUT else ():
         g = result[name]
         print(
             f"{name:>13}: {g['frames']:4d} frames  PSNR {_fmt(g['psnr'], 2)} dB  "
@@ -42,6 +46,5 @@ def main(args: argparse.Namespace) -> int:
         )
     if result["lpips_unavailable"] and not args.no_lpips:
         print(f"LPIPS unavailable: {result['lpips_unavailable']}", file=sys.stderr)
-    if args.json:
-        write_json(args.json, result)
+    cli.write_figures(args, result)
     return 0

@@ -6,30 +6,35 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from mgslam.cli.arguments import add_command, add_output_flags, add_run_folder, new_output, wrote
+
 
 def register(subparsers: Any) -> None:
     """Add the ``export`` subcommand and its formats."""
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         "export",
         help="export a run: COLMAP model, PLY patch cloud, KITTI/EuRoC/TUM trajectory",
         description="Export a run folder to formats other tools read.",
     )
     formats = parser.add_subparsers(dest="format", metavar="FORMAT", required=True)
 
-    p = formats.add_parser(
+    p = add_command(
+        formats,
         "colmap",
         help="keyframe images, camera, poses and patch points as a COLMAP model (pycolmap)",
         description="Write OUT/images/ (keyframes) and OUT/sparse/0/ (cameras, images, "
         "points3D as COLMAP binaries): the layout COLMAP and 3D Gaussian Splatting trainers open.",
     )
-    p.add_argument("run", metavar="RUN_DIR", help="run folder")
-    p.add_argument("out", metavar="OUT", help="output folder (new or empty)")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
+    add_run_folder(p, snapshot=True)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (new or empty)")
+    add_output_flags(p, quiet="no 'wrote' line", overwrite="replace a non-empty DIR")
     p.set_defaults(func=_colmap)
 
-    p = formats.add_parser("ply", help="the observed patch points as a coloured PLY (open3d)")
-    p.add_argument("run", metavar="RUN_DIR", help="run folder")
-    p.add_argument("out", metavar="OUT", help="PLY file to write")
+    p = add_command(formats, "ply", help="the observed patch points as a coloured PLY (open3d)")
+    add_run_folder(p, snapshot=True)
+    p.add_argument("--out", required=True, metavar="FILE", help="PLY file to write")
+    add_output_flags(p, quiet="no 'wrote' line")
     p.set_defaults(func=_ply)
 
     for name, what in (
@@ -37,9 +42,10 @@ def register(subparsers: Any) -> None:
         ("euroc", "EuRoC csv (ns, position, quaternion wxyz)"),
         ("tum", "TUM lines (timestamp tx ty tz qx qy qz qw)"),
     ):
-        p = formats.add_parser(name, help=f"the trajectory as {what}")
-        p.add_argument("run", metavar="RUN_DIR", help="run folder")
-        p.add_argument("out", metavar="OUT", help="file to write")
+        p = add_command(formats, name, help=f"the trajectory as {what}")
+        add_run_folder(p)
+        p.add_argument("--out", required=True, metavar="FILE", help="file to write")
+        add_output_flags(p, quiet="no 'wrote' line")
         p.add_argument(
             "--keyframes",
             action="store_true",
@@ -55,10 +61,11 @@ def _colmap(args: argparse.Namespace) -> int:
     from mgslam.inspect.graph import GraphSnapshot
 
     result = export_colmap(GraphSnapshot.load(Path(args.run)), Path(args.out), args.overwrite)
-    print(
-        f"wrote {args.out}: {result.images} images, {result.points} points, "
+    wrote(
+        args,
+        f"{args.out}: {result.images} images, {result.points} points, "
         f"{result.observations} observations, mean reprojection error "
-        f"{result.mean_reprojection_error:.3f} px"
+        f"{result.mean_reprojection_error:.3f} px",
     )
     return 0
 
@@ -67,16 +74,19 @@ def _ply(args: argparse.Namespace) -> int:
     from mgslam.export.ply import export_ply
     from mgslam.inspect.graph import GraphSnapshot
 
-    count = export_ply(GraphSnapshot.load(Path(args.run)), Path(args.out))
-    print(f"wrote {args.out} ({count} points)")
+    out = new_output(args.out, args.overwrite)
+    count = export_ply(GraphSnapshot.load(Path(args.run)), out)
+    wrote(args, f"{out} ({count} points)")
     return 0
 
 
 def _trajectory(args: argparse.Namespace) -> int:
     from mgslam.export.trajectories import run_trajectory, write_trajectory
 
-    trajectory = run_trajectory(Path(args.run), keyframes=args.keyframes)
+    out = new_output(args.out, args.overwrite)
     times = getattr(args, "times", None)
-    write_trajectory(trajectory, args.format, Path(args.out), Path(times) if times else None)
-    print(f"wrote {args.out} ({len(trajectory)} poses, {args.format})")
+    times = None if times is None else new_output(times, args.overwrite)
+    trajectory = run_trajectory(Path(args.run), keyframes=args.keyframes)
+    write_trajectory(trajectory, args.format, out, times)
+    wrote(args, f"{out} ({len(trajectory)} poses, {args.format})")
     return 0

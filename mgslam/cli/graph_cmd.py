@@ -4,13 +4,14 @@ errors and pair headings against ground truth)."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from mgslam.cli.arguments import positive_int
+from mgslam.cli import arguments as cli
+
+ACTIONS = ("summary", "dot", "plot", "residuals", "flow-errors", "headings")
 
 
 def _frame_range(text: str) -> tuple[int | None, int | None]:
@@ -36,27 +37,33 @@ def _positive(text: str) -> float:
 
 def register(subparsers: Any) -> None:
     """Add the ``graph`` subcommand and its actions."""
-    parser = subparsers.add_parser(
+    parser = cli.add_command(
+        subparsers,
         "graph",
-        help="inspect a run's factor graph (summary, Graphviz DOT, plots, residual images)",
+        help="inspect a run's factor graph: " + ", ".join(ACTIONS),
         description="Inspect the factor-graph snapshot (graph.npz) a run folder holds.",
     )
-    actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    run_help = "run folder (or its graph.npz)"
+    actions = parser.add_subparsers(
+        dest="action", metavar="{" + ",".join(ACTIONS) + "}", required=True
+    )
 
-    p = actions.add_parser(
+    p = cli.add_command(
+        actions,
         "summary",
         help="variables, factors by kind and batch, errors, confidences, iSAM2 statistics",
     )
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    cli.add_run_folder(p, snapshot=True)
+    cli.add_json(p, "the summary")
     p.add_argument(
         "--worst", type=int, default=8, metavar="N", help="list the N batches of largest error"
     )
+    cli.add_output_flags(p, quiet="no 'wrote' line")
     p.set_defaults(func=_summary)
 
-    p = actions.add_parser("dot", help="the pose-level graph as Graphviz DOT on standard output")
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    p = cli.add_command(actions, "dot", help="the pose-level graph as Graphviz DOT")
+    cli.add_run_folder(p, snapshot=True)
+    p.add_argument("--out", metavar="FILE", help="DOT file to write (default: standard output)")
+    cli.add_output_flags(p, quiet="no 'wrote' line")
     p.add_argument(
         "--frames",
         type=_frame_range,
@@ -66,32 +73,37 @@ def register(subparsers: Any) -> None:
     )
     p.set_defaults(func=_dot)
 
-    p = actions.add_parser(
-        "plot", help="PNGs: sparsity pattern, per-batch error over time, trajectory with loops"
+    p = cli.add_command(
+        actions,
+        "plot",
+        help="PNGs: sparsity pattern, per-batch error over time, trajectory with loops",
     )
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    cli.add_run_folder(p, snapshot=True)
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNGs")
+    cli.add_output_flags(p, quiet="no 'wrote' lines", overwrite="replace the PNGs in DIR")
     p.set_defaults(func=_plot)
 
-    p = actions.add_parser(
-        "residuals", help="one keyframe's patch residuals drawn on its image (PNG)"
+    p = cli.add_command(
+        actions, "residuals", help="one keyframe's patch residuals drawn on its image (PNG)"
     )
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    cli.add_run_folder(p, snapshot=True)
     p.add_argument("frame", type=int, metavar="FRAME", help="keyframe id (input frame index)")
     p.add_argument("--out", required=True, metavar="FILE", help="PNG to write")
     p.add_argument(
         "--scale",
         type=_positive,
         default=1.0,
-        help="arrow length factor (default 1: true pixels; residuals are often sub-pixel)",
+        help="arrow length factor (1: true pixels; residuals are often sub-pixel)",
     )
+    cli.add_output_flags(p, quiet="no 'wrote' line")
     p.set_defaults(func=_residuals)
-    _register_ground_truth_actions(actions, run_help)
+    _register_ground_truth_actions(actions)
 
 
-def _register_ground_truth_actions(actions: Any, run_help: str) -> None:
+def _register_ground_truth_actions(actions: Any) -> None:
     """The actions that measure a run against ground truth."""
-    p = actions.add_parser(
+    p = cli.add_command(
+        actions,
         "flow-errors",
         help="each edge's flow against the ground truth's epipolar lines, by the edge's weight",
         description="The Sampson distance of every edge's measured target from the epipolar "
@@ -99,12 +111,14 @@ def _register_ground_truth_actions(actions: Any, run_help: str) -> None:
         "the flow itself), overall and binned by the edge's weight in the factors, with the rank "
         "correlation of weight and error.",
     )
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    cli.add_run_folder(p, snapshot=True)
     _ground_truth_arguments(p)
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    cli.add_json(p)
+    cli.add_output_flags(p, quiet="no 'wrote' line")
     p.set_defaults(func=_flow_errors)
 
-    p = actions.add_parser(
+    p = cli.add_command(
+        actions,
         "headings",
         help="each frame pair's direction of travel from its own flows and from the run's "
         "poses, against the ground truth's, by frame gap",
@@ -114,11 +128,12 @@ def _register_ground_truth_actions(actions: Any, run_help: str) -> None:
         "the three motions; medians by frame gap. Flows nearer the truth than the run's poses: "
         "the optimization lost a translation the flows held.",
     )
-    p.add_argument("run", metavar="RUN_DIR", help=run_help)
+    cli.add_run_folder(p, snapshot=True)
     _ground_truth_arguments(p)
-    min_edges = "fewest weighted edges a pair needs (default 40; 5 at least)"
-    p.add_argument("--min-edges", type=positive_int, default=40, metavar="N", help=min_edges)
-    p.add_argument("--json", action="store_true", help="print the figures as JSON")
+    min_edges = "fewest weighted edges a pair needs (5 at least)"
+    p.add_argument("--min-edges", type=cli.positive_int, default=40, metavar="N", help=min_edges)
+    cli.add_json(p)
+    cli.add_output_flags(p, quiet="no 'wrote' line")
     p.set_defaults(func=_headings)
 
 
@@ -147,64 +162,53 @@ def _load(args: argparse.Namespace):
 def _summary(args: argparse.Namespace) -> int:
     from mgslam.inspect.summary import format_summary, graph_summary
 
+    cli.claim_outputs(args, args.json)
     summary = graph_summary(_load(args), worst=max(args.worst, 0))
-    return _emit(summary, args.json, format_summary)
+    return _emit(args, summary, format_summary)
 
 
-def _emit(figures: dict, as_json: bool, text: Callable[[dict], str]) -> int:
-    """Print ``figures`` as JSON or as ``text`` formats them."""
-    if as_json:
-        json.dump(figures, sys.stdout, indent=2)
-        sys.stdout.write("\n")
-    else:
+def _emit(args: argparse.Namespace, figures: dict, text: Callable[[dict], str]) -> int:
+    """``figures`` as ``--json`` asks (a file or stdout), else printed as ``text`` formats them."""
+    if args.json is None:
         print(text(figures))
+    else:
+        cli.write_figures(args, figures)
     return 0
 
 
 def _dot(args: argparse.Namespace) -> int:
+    from mgslam.atomic import atomic_open
     from mgslam.inspect.dot import graph_dot
 
+    out = None if args.out is None else cli.new_output(args.out, args.overwrite)
     first, last = args.frames
-    sys.stdout.write(graph_dot(_load(args), first, last))
+    text = graph_dot(_load(args), first, last)
+    if out is None:
+        sys.stdout.write(text)
+        return 0
+    with atomic_open(out, "w") as handle:
+        handle.write(text)
+    cli.wrote(args, str(out))
     return 0
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from mgslam.inspect.plots import write_plots
+    from mgslam.inspect.plots import PLOT_NAMES, write_plots
 
+    for name in PLOT_NAMES:
+        cli.new_output(Path(args.out) / name, args.overwrite)
     for path in write_plots(_load(args), Path(args.out)):
-        print(f"wrote {path}")
+        cli.wrote(args, str(path))
     return 0
 
 
 def _residuals(args: argparse.Namespace) -> int:
     from mgslam.inspect.residual_image import draw_residuals
 
-    count = draw_residuals(_load(args), args.frame, Path(args.out), args.scale)
-    print(f"wrote {args.out} ({count} edges)")
+    out = cli.new_output(args.out, args.overwrite)
+    count = draw_residuals(_load(args), args.frame, out, args.scale)
+    cli.wrote(args, f"{out} ({count} edges)")
     return 0
-
-
-def _run_ground_truth(run: Path):
-    """The ground truth of the sequence a run folder's summary.json names."""
-    from mgslam.data.detect import reopen_input
-    from mgslam.errors import MgslamError
-
-    folder = run.parent if run.suffix == ".npz" else run
-    summary = folder / "summary.json"
-    try:
-        source = json.loads(summary.read_text())["input"]
-        reader = reopen_input(source, with_gt=True)
-    except (OSError, ValueError, KeyError, TypeError):
-        raise MgslamError(
-            "no readable summary.json to find the ground truth; pass --gt FILE", summary
-        ) from None
-    except MgslamError as exc:
-        raise MgslamError(f"{exc}; pass --gt FILE") from None
-    gt = reader.ground_truth()
-    if gt is None:
-        raise MgslamError(f"{source['path']} has no ground truth; pass --gt FILE", summary)
-    return gt
 
 
 def _flow_errors(args: argparse.Namespace) -> int:
@@ -214,20 +218,23 @@ def _flow_errors(args: argparse.Namespace) -> int:
         format_flow_error_report,
     )
 
+    cli.claim_outputs(args, args.json)
     snap = _load(args)
     report = flow_error_report(edge_flow_errors(snap, _ground_truth(args), args.max_diff))
-    return _emit(report, args.json, format_flow_error_report)
+    return _emit(args, report, format_flow_error_report)
 
 
 def _ground_truth(args: argparse.Namespace):
+    from mgslam.cli.run_folder import run_ground_truth
     from mgslam.trajectory import read_trajectory
 
-    return read_trajectory(args.gt) if args.gt else _run_ground_truth(Path(args.run))
+    return read_trajectory(args.gt) if args.gt else run_ground_truth(args.run)
 
 
 def _headings(args: argparse.Namespace) -> int:
     from mgslam.inspect.headings import format_heading_report, heading_report, pair_headings
 
+    cli.claim_outputs(args, args.json)
     snap = _load(args)
     result = pair_headings(snap, _ground_truth(args), args.max_diff, max(args.min_edges, 5))
-    return _emit(heading_report(result), args.json, format_heading_report)
+    return _emit(args, heading_report(result), format_heading_report)

@@ -12,21 +12,28 @@ import numpy as np
 from tqdm import tqdm
 
 from mgslam.atomic import atomic_open
-from mgslam.cli.arguments import positive_int
+from mgslam.cli.arguments import (
+    add_command,
+    add_output_flags,
+    add_run_folder,
+    new_output,
+    positive_int,
+)
 from mgslam.errors import MgslamError
 
 
 def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "render",
         help="render a run's map.ply at the poses of its trajectory.tum",
         description="Render the Gaussian map of a run folder at every N-th estimated pose "
         "(trajectory.tum) and write PNGs named by timestamp.",
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
+    add_run_folder(p, "run_dir")
     p.add_argument("--every", type=positive_int, default=1, metavar="N", help="every N-th pose")
-    p.add_argument("--out", metavar="DIR", help="output folder (default RUN_DIR/renders)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", metavar="DIR", help="output folder (default RUN/renders)")
+    add_output_flags(p, quiet="no progress bar", overwrite="write into a DIR that holds files")
     p.set_defaults(func=main)
 
 
@@ -34,7 +41,7 @@ def main(args: argparse.Namespace) -> int:
     from mgslam.mapping.evaluation import load_run, render_pose
 
     run = load_run(args.run_dir)
-    out = Path(args.out) if args.out else run.root / "renders"
+    out = new_output(Path(args.out) if args.out else run.root / "renders", args.overwrite)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -8,6 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
+from mgslam.cli.arguments import add_command
 from mgslam.device import DEVICES
 from mgslam.errors import MgslamError
 
@@ -16,7 +17,8 @@ RUN_MARKER = "summary.json"
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """The ``run`` subcommand and its options."""
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "run",
         help="track a sequence and write trajectory, summary and factor-graph snapshot",
         description="Track a monocular RGB sequence. Without PATH, the built-in synthetic loop "

@@ -7,10 +7,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mgslam.cli.arguments import add_command, add_output_flags
+
 
 def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``synth`` subcommand to ``subparsers``."""
-    parser = subparsers.add_parser(
+    parser = add_command(
+        subparsers,
         "synth",
         help="render a synthetic TUM RGB-D sequence with ground truth",
         description="Render a procedurally textured room along a camera path into a TUM RGB-D "
@@ -18,9 +21,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         "calibration.txt (fx fy cx cy) and synthetic.json.",
     )
     parser.add_argument(
-        "out",
+        "--out",
         type=Path,
-        metavar="OUT",
+        required=True,
+        metavar="DIR",
         help="folder to create (must not exist or be empty, unless --overwrite)",
     )
     parser.add_argument(
@@ -29,41 +33,34 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         metavar="loop|line|FILE",
         help="camera path: 'loop' (a closed lap of about 13 m that returns to its start), 'line' "
         "(a traverse that never revisits a view) or a TUM/EuRoC trajectory file to follow, "
-        "resampled at --rate and fitted into the room (default: loop)",
+        "resampled at --rate and fitted into the room",
     )
     parser.add_argument(
         "--frames",
         type=int,
         default=400,
-        help="number of frames (a FILE path may give fewer; default: 400)",
+        help="number of frames (a FILE path may give fewer)",
     )
-    parser.add_argument("--rate", type=float, default=15.0, help="frame rate in Hz (default: 15)")
+    parser.add_argument("--rate", type=float, default=15.0, help="frame rate in Hz")
     parser.add_argument(
         "--seed",
         type=int,
         default=0,
-        help="seed of the room's layout and textures and of the path's wobble (default: 0)",
+        help="seed of the room's layout and textures and of the path's wobble",
     )
-    parser.add_argument(
-        "--width", type=int, default=640, help="image width in pixels (default: 640)"
-    )
-    parser.add_argument(
-        "--height", type=int, default=480, help="image height in pixels (default: 480)"
-    )
-    parser.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace OUT if it holds an earlier synthetic sequence",
-    )
+    parser.add_argument("--width", type=int, default=640, help="image width in pixels")
+    parser.add_argument("--height", type=int, default=480, help="image height in pixels")
     parser.add_argument(
         "--exposure",
         type=float,
         default=0.0,
         metavar="SHARE",
         help="motion-blur each colour frame by the camera's motion over this share of the frame "
-        "interval, 0-1 (default: 0, sharp)",
+        "interval, 0-1 (0: sharp)",
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_output_flags(
+        parser, quiet="no progress bar", overwrite="replace an earlier synthetic sequence in DIR"
+    )
     parser.set_defaults(func=run)
     return parser
 

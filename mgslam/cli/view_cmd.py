@@ -6,18 +6,28 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from mgslam.cli.arguments import add_command, add_output_flags, add_run_folder, new_output, wrote
+
 
 def register(subparsers: Any) -> None:
     """Add the ``view`` subcommand."""
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "view",
         help="interactive 3D view of a run in rerun (optional: pip install 'mgslam[view]')",
         description="Log a run's keyframes (camera frusta and images), trajectory, patch points "
         "and loop edges to rerun: spawn the viewer, or save a .rrd recording.",
     )
-    p.add_argument("run", metavar="RUN_DIR", help="run folder (or its graph.npz)")
-    p.add_argument("--save", metavar="FILE", help="write a .rrd recording instead of viewing")
+    add_run_folder(p, snapshot=True)
+    p.add_argument(
+        "--out",
+        "--save",
+        dest="out",
+        metavar="FILE",
+        help="write a .rrd recording instead of viewing",
+    )
     p.add_argument("--no-images", action="store_true", help="leave the keyframe images out")
+    add_output_flags(p, quiet="no 'wrote' line", overwrite="replace an existing recording")
     p.set_defaults(func=main)
 
 
@@ -32,12 +42,12 @@ def main(args: argparse.Namespace) -> int:
     rr = import_rerun()
     snap = GraphSnapshot.load(Path(args.run))
     rec = rr.RecordingStream("mgslam")
-    if not args.save:
+    if not args.out:
         rec.spawn()
         log_snapshot(snap, rec, images=not args.no_images)
         rec.flush()
         return 0
-    save = Path(args.save)
+    save = new_output(args.out, args.overwrite)
     if not save.parent.is_dir():
         raise MgslamError("the folder of the recording does not exist", save)
     fd, tmp = tempfile.mkstemp(dir=save.parent, prefix=f".{save.name}.", suffix=".rrd")
@@ -52,5 +62,5 @@ def main(args: argparse.Namespace) -> int:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    print(f"wrote {save}")
+    wrote(args, str(save))
     return 0

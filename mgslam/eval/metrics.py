@@ -273,26 +273,30 @@ def format_figures(figures: dict[str, Any]) -> str:
     return "\n".join(f"{name:<{width}}  {value} {unit}".rstrip() for name, value, unit in rows)
 
 
-def evaluate_files(
-    gt_path: str | Path,
-    est_path: str | Path,
+def evaluate_files(gt_path: str | Path, est_path: str | Path, **options: Any) -> dict[str, Any]:
+    """Read both files (TUM, EuRoC or KITTI, detected) and evaluate them:
+    ``evaluate_trajectories`` with its keyword ``options``. Returns the figures."""
+    gt_path, est_path = Path(gt_path), Path(est_path)
+    gt, est = read_trajectory(gt_path), read_trajectory(est_path)
+    return evaluate_trajectories(gt, est, str(gt_path), str(est_path), **options)
+
+
+def evaluate_trajectories(
+    gt: Trajectory,
+    est: Trajectory,
+    gt_name: str,
+    est_name: str,
     align: str = "sim3",
     max_diff: float = 0.01,
     delta: int = 1,
     json_path: str | Path | None = None,
     plot_path: str | Path | None = None,
 ) -> dict[str, Any]:
-    """``mgslam eval``: read both files (TUM, EuRoC or KITTI, detected), compute ``evaluate``.
-
-    Optionally writes the figures as JSON and a plot of the aligned trajectories (PNG).
-    Returns the figures.
-    """
-    gt_path, est_path = Path(gt_path), Path(est_path)
-    gt = read_trajectory(gt_path)
-    est = read_trajectory(est_path)
-    result = ate(gt, est, align, max_diff, gt_name=str(gt_path), est_name=str(est_path))
+    """ATE and RPE of ``est`` against ``gt`` (named ``gt_name`` / ``est_name`` in the figures);
+    optionally the figures as JSON and a PNG of the aligned trajectories. Returns the figures."""
+    result = ate(gt, est, align, max_diff, gt_name=gt_name, est_name=est_name)
     rel = _rpe_of_associated(result.gt, result.est_aligned, delta)
-    figures = {"gt": str(gt_path), "est": str(est_path)}
+    figures = {"gt": gt_name, "est": est_name}
     figures.update(_figures(result, rel, len(gt), len(est), max_diff))
     if json_path is not None:
         try:
@@ -302,6 +306,8 @@ def evaluate_files(
     if plot_path is not None:
         from mgslam.eval.plot import plot_trajectories
 
-        title = f"{est_path.name} vs {gt_path.name}: ATE RMSE {result.rmse:.4f} m ({align})"
+        title = (
+            f"{Path(est_name).name} vs {Path(gt_name).name}: ATE RMSE {result.rmse:.4f} m ({align})"
+        )
         plot_trajectories(gt, result.est_aligned, plot_path, title)
     return figures
