@@ -8,13 +8,14 @@ so the choice between them (``make_sampler``) is made here, above both.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from mgslam.backend import make_backend
 from mgslam.backend.solvers import GraphBackend
 from mgslam.camera import Intrinsics
+from mgslam.config import Config
 from mgslam.device import resolve_device
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import make_flow
@@ -35,7 +36,7 @@ class Pipeline:
 
 
 def build_pipeline(
-    config: Mapping[str, Any],
+    config: Config,
     intrinsics: Intrinsics,
     listeners: Sequence[KeyframeListener] = (),
     frame_rate: float | None = None,
@@ -54,7 +55,7 @@ def build_pipeline(
 
         mapper = Mapper(config["mapping"], intrinsics, seed=seed, device=device)
     tracker = Tracker(
-        front,
+        config.typed().frontend,
         intrinsics,
         backend,
         make_flow(flow, device),

@@ -352,7 +352,7 @@ def test_loop_batch_moves_isam2_estimate_towards_truth(scene, intrinsics) -> Non
     renders = [render_view(scene, pose, intrinsics) for pose in path]
     front, back = config["frontend"], config["backend"]
     tracker = Tracker(
-        front,
+        config.typed().frontend,
         intrinsics,
         make_backend("isam2", back),
         make_flow(config["flow"]),

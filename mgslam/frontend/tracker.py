@@ -26,6 +26,7 @@ import numpy as np
 
 from mgslam.backend.solvers import D, GraphBackend, X
 from mgslam.camera import Intrinsics
+from mgslam.config import FrontendConfig
 from mgslam.data.frame import Frame
 from mgslam.factors.batches import BatchKind
 from mgslam.factors.gauge import make_distance_factor
@@ -71,7 +72,7 @@ class Tracker:
 
     def __init__(
         self,
-        config: Mapping,
+        config: FrontendConfig,
         intrinsics: Intrinsics,
         backend: GraphBackend,
         flow: PatchFlow,
@@ -105,8 +106,8 @@ class Tracker:
             self.images,
             self.stats.timings,
             intrinsics.K,
-            config["coarse_patches"],
-            config["min_pnp_inliers"],
+            config.coarse_patches,
+            config.min_pnp_inliers,
         )
         self.edges = WindowEdges(
             self.graph,
@@ -116,14 +117,14 @@ class Tracker:
             self.images,
             self.stats.timings,
             huber,
-            config["max_edge_rotation"],
+            config.max_edge_rotation,
         )
         self.keyframe_policy = KeyframePolicy(
             self.graph,
             backend,
             projector,
-            config["keyframe_threshold"],
-            config["keyframe_rotation_weight"],
+            config.keyframe_threshold,
+            config.keyframe_rotation_weight,
         )
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
@@ -241,13 +242,13 @@ class Tracker:
             FrameRecord(frame.timestamp, frame.index, reference, relative, path=frame.path)
         )
         if not init.frames:
-            init.start(frame, grey, self.sampler.sample(frame.image, 4 * cfg["patches_per_frame"]))
+            init.start(frame, grey, self.sampler.sample(frame.image, 4 * cfg.patches_per_frame))
             return
         good = init.add(frame, grey)
-        waited = len(init.frames) > 4 * cfg["init_frames"]
+        waited = len(init.frames) > 4 * cfg.init_frames
         if good.sum() < MIN_POINTS:
             self._restart_initialization(frame, grey)
-        elif init.parallax(good) < cfg["init_min_parallax"]:
+        elif init.parallax(good) < cfg.init_min_parallax:
             if waited:
                 self._restart_initialization(frame, grey)  # still camera: slide the buffer
         elif not self._two_view_init(good) and waited:
@@ -284,7 +285,7 @@ class Tracker:
             return False
         first = init.frames[0][0].index
         # patches of the first frame: the best-conditioned inliers, with triangulated depths
-        rows, kept = init.choose_patches(good, view, self.cfg["patches_per_frame"])
+        rows, kept = init.choose_patches(good, view, self.cfg.patches_per_frame)
         pose0, gauge, scale = np.eye(4), "gauge", 1.0
         if self.relocalizing:  # continue where the motion model left the camera, at the depth of
             # the old segment's patches, which the new segment's patches take on
@@ -362,7 +363,7 @@ class Tracker:
         pose_prev = self.backend.pose(prev)
         before = self.backend.pose(frames[-2]) if len(frames) >= 2 else None
         # lost frames since ``prev`` extend the step
-        predicted = predict_pose(pose_prev, before, cfg["motion_damping"] * (1 + self._lost_run))
+        predicted = predict_pose(pose_prev, before, cfg.motion_damping * (1 + self._lost_run))
         hosts = frames[-self.lifetime :]
         motion = MotionState(pose_prev, self._scene_inverse_depth, self._lost_run)
         located = self.locator.locate(grey, frames, hosts, predicted, self.edges.newest, motion)
@@ -397,7 +398,7 @@ class Tracker:
 
     def _backward_targets(self) -> list[int]:
         """The previous ``backward_frames`` frames of the window (DPVO's backward edges)."""
-        count = min(self.cfg["backward_frames"], self.window - 1)
+        count = min(self.cfg.backward_frames, self.window - 1)
         return self.segment_frames[-count - 1 : -1] if count > 0 else []
 
     def _optimize(self, n: int) -> None:
@@ -407,7 +408,7 @@ class Tracker:
         t = time.perf_counter()
         self.backend.update()
         timings["backend"] += time.perf_counter() - t
-        for _ in range(self.cfg["iterations"] - 1):
+        for _ in range(self.cfg.iterations - 1):
             changed = self.edges.repredict(n)
             t = time.perf_counter()
             if self.backend.relinearize([BatchKind.WINDOW]) or changed:
@@ -418,7 +419,7 @@ class Tracker:
         """Frame ``frame`` could not be located: it follows the motion model, out of the graph;
         too many in a row also feed a new initialization."""
         self._lost_run += 1
-        if self._lost_run >= self.cfg["relocalize_after"]:
+        if self._lost_run >= self.cfg.relocalize_after:
             if not self.relocalizing:
                 self._anchor_depth = 1.0 / self._median_inverse_depth(self.segment_frames[-4:])
                 self.relocalizing = True
@@ -445,7 +446,7 @@ class Tracker:
         """Sample the patches of frame ``n``; inverse depth starts at the recent median."""
         t = time.perf_counter()
         centres = self.sampler.sample(
-            frame.image, self.cfg["patches_per_frame"], pose=self.backend.pose(n)
+            frame.image, self.cfg.patches_per_frame, pose=self.backend.pose(n)
         )
         ids = self.graph.add_patches(n, centres, pixel_colours(frame.image, centres))
         values = np.full(len(ids), self._median_inverse_depth(self.segment_frames[-4:-1]))

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
+from mgslam.config import FrontendConfig
 
 MAX_SCALE = 4.0  # 60 Hz video at the 15 Hz reference
 
@@ -24,11 +23,11 @@ def frames_at_rate(count: int, rate: float | None, reference: float) -> int:
     return round(count * min(rate / reference, MAX_SCALE))  # > count before rounding
 
 
-def window_frames(frontend: Mapping[str, Any], rate: float | None) -> tuple[int, int]:
+def window_frames(frontend: FrontendConfig, rate: float | None) -> tuple[int, int]:
     """The optimization window and the patch lifetime (frames) of the ``frontend`` config at
     ``rate`` Hz."""
-    reference = frontend["reference_rate"]
+    reference = frontend.reference_rate
     return (
-        frames_at_rate(frontend["optimization_window"], rate, reference),
-        frames_at_rate(frontend["patch_lifetime"], rate, reference),
+        frames_at_rate(frontend.optimization_window, rate, reference),
+        frames_at_rate(frontend.patch_lifetime, rate, reference),
     )
