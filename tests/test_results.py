@@ -1,4 +1,5 @@
-"""Results on record: benchmark result files and the README tables generated from them."""
+"""Results on record: benchmark result files and the README and docs tables generated from
+them."""
 
 from __future__ import annotations
 
@@ -42,7 +43,44 @@ def test_every_record_in_docs_results_reads() -> None:
 
 def test_readme_tables_match_their_records(monkeypatch: pytest.MonkeyPatch) -> None:
     tool = _tool("readme_tables", monkeypatch)
-    assert tool.main(["--check"]) == 0, "run tools/readme_tables.py and commit the README"
+    assert tool.main(["--check"]) == 0, "run tools/readme_tables.py and commit the pages"
+
+
+def test_every_page_and_record_is_covered(monkeypatch: pytest.MonkeyPatch) -> None:
+    tool = _tool("readme_tables", monkeypatch)
+    covered = {p.resolve() for p in tool.pages()}
+    assert (ROOT / "README.md").resolve() in covered
+    for page in (ROOT / "docs").rglob("*.md"):
+        assert page.resolve() in covered, f"{page} is not checked"
+    # the results page shows every record on file, the README a summary of some
+    results_page = (ROOT / "docs" / "results.md").read_text()
+    named = " ".join(m.group(2) for m in tool.BLOCK.finditer(results_page))
+    for record in sorted((ROOT / "docs" / "results").glob("*.json")):
+        assert f"docs/results/{record.name}" in named, f"{record.name} has no table"
+    assert tool.BLOCK.search((ROOT / "README.md").read_text()), "the README summary is generated"
+
+
+def test_docs_page_block_with_chosen_columns(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    tool = _tool("readme_tables", monkeypatch)
+    (tmp_path / "pyproject.toml").write_text("")
+    columns = ["run", "ATE", "fps"]
+    table = make_record("table", "mgslam run", ROOT, columns=columns, rows=[["x", 0.5, 9]])
+    write_record(tmp_path / "docs" / "results" / "t.json", table)
+    page = tmp_path / "docs" / "page.md"
+    page.write_text(
+        "# page\n<!-- results: docs/results/t.json | columns: fps; run -->\n<!-- /results -->\n"
+    )
+    assert [p.resolve() for p in tool.pages(tmp_path)] == [
+        (tmp_path / "README.md").resolve(),
+        page.resolve(),
+    ]
+    assert tool.main(["--file", str(page)]) == 0  # names resolve from the repository root
+    assert "| fps | run |\n|---|---|\n| 9 | x |" in page.read_text()
+    assert tool.main(["--file", str(page), "--check"]) == 0
+    page.write_text(page.read_text().replace("columns: fps; run", "columns: speed"))
+    assert tool.main(["--file", str(page)]) == 2  # no such column: one error line
 
 
 def test_blocks_are_regenerated_and_the_rest_kept(
