@@ -17,7 +17,7 @@ from mgslam.cli.main import SUBCOMMANDS, build_parser, main
 # options that name a file or folder the command writes
 OUTPUT_OPTIONS = ("--out", "--json", "--plot", "--sheet", "--times")
 # commands whose first positional argument is a run folder
-READS_A_RUN = ("eval", "eval-map", "render", "query", "view", "export", "graph")
+READS_A_RUN = ("eval", "eval-map", "map", "render", "query", "view", "export", "graph")
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

@@ -119,13 +119,8 @@ class Tracker:
             huber,
             config.max_edge_rotation,
         )
-        self.keyframe_policy = KeyframePolicy(
-            self.graph,
-            backend,
-            projector,
-            config.keyframe_threshold,
-            config.keyframe_rotation_weight,
-        )
+        thresholds = (config.keyframe_threshold, config.keyframe_rotation_weight)
+        self.keyframe_policy = KeyframePolicy(self.graph, backend, projector, *thresholds)
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
         self.keyframe_listeners: list[KeyframeListener] = []
