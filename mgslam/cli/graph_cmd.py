@@ -25,16 +25,6 @@ def _frame_range(text: str) -> tuple[int | None, int | None]:
         ) from None
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive: {text!r}")
-    return value
-
-
 def register(subparsers: Any) -> None:
     """Add the ``graph`` subcommand and its actions."""
     parser = cli.add_command(
@@ -91,7 +81,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", required=True, metavar="FILE", help="PNG to write")
     p.add_argument(
         "--scale",
-        type=_positive,
+        type=cli.positive_float,
         default=1.0,
         help="arrow length factor (1: true pixels; residuals are often sub-pixel)",
     )
@@ -146,7 +136,7 @@ def _ground_truth_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--max-diff",
-        type=_positive,
+        type=cli.positive_float,
         default=0.02,
         metavar="S",
         help="largest time difference in seconds between a frame and its ground-truth pose",
