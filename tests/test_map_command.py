@@ -15,6 +15,7 @@ from mgslam.trajectory import read_tum
 
 STEPS = ["--steps", "4", "--quiet", "--held-out", "2"]
 FAST = ["--set", "mapping.final_downscale=4", "--set", "mapping.seed_stride=16"]
+CAMERAS = ["--set", "mapping.exposure=channel", "--set", "mapping.refine_poses=true"]
 
 
 def reopenable_copy(synthetic_run_dir: Path, dest: Path) -> Path:
@@ -41,7 +42,7 @@ def reopenable_copy(synthetic_run_dir: Path, dest: Path) -> Path:
 def refined_run(synthetic_run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The conftest run (tracking only) with a map built from its patches by ``mgslam map``."""
     run = reopenable_copy(synthetic_run_dir, tmp_path_factory.mktemp("map"))
-    assert main(["map", str(run), *STEPS, *FAST]) == 0
+    assert main(["map", str(run), *STEPS, *FAST, *CAMERAS]) == 0
     return run
 
 
@@ -72,7 +73,8 @@ def test_map_refines_an_existing_map_and_keeps_it_on_failure(
     run = tmp_path / "run"
     shutil.copytree(refined_run, run)
     before = (run / "map.ply").read_bytes()
-    assert main(["map", str(run), *STEPS, *FAST, "--set", "mapping.max_gaussians=50"]) == 0
+    cap = ["--set", "mapping.max_gaussians=50"]
+    assert main(["map", str(run), *STEPS, *FAST, *CAMERAS, *cap]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert not summary["map_refinement"]["from_scratch"]
     assert summary["map_refinement"]["gaussians"] <= 50  # the cap holds

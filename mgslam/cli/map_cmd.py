@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from mgslam.cli.arguments import positive_float, positive_int
+from mgslam.cli import arguments as cli
 from mgslam.errors import MgslamError
 
 
 def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
+    p = cli.add_command(
+        subparsers,
         "map",
         help="refine a finished run's Gaussian map from its keyframes and optimized poses",
         description="Refine the run's map.ply (or build one from the keyframes' patches where the "
@@ -18,12 +19,13 @@ def register(subparsers: Any) -> None:
         "included. Writes map.ply (the old one kept until the new one is complete), "
         "keyframes_refined.tum, exposure.json, map_refinement.csv and map_refinement.png (the "
         "held-out PSNR over steps) into the run folder.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("run_dir", metavar="RUN_DIR", help="run folder written by `mgslam run`")
+    cli.add_run_folder(p, "run_dir")
     budget = p.add_mutually_exclusive_group()
-    budget.add_argument("--minutes", type=positive_float, default=None, help="wall-time budget")
-    budget.add_argument("--steps", type=positive_int, default=None, help="step budget")
+    budget.add_argument(
+        "--minutes", type=cli.positive_float, default=None, help="wall-time budget (default: 5)"
+    )
+    budget.add_argument("--steps", type=cli.positive_int, default=None, help="step budget")
     p.add_argument(
         "--held-out",
         type=int,
@@ -83,9 +85,11 @@ def main(args: argparse.Namespace) -> int:
         if ate
         else ""
     )
+    if args.quiet:
+        return 0
     print(
         f"map: {record['steps']} steps in {record['seconds']:.0f} s, {record['gaussians']} "
         f"Gaussians{held}{ate_text}"
     )
-    print(f"wrote {args.run_dir}")
+    cli.wrote(args, args.run_dir)
     return 0
