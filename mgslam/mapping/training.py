@@ -64,8 +64,8 @@ class MapTraining:
         lr_start = float(self.cfg.get("final_lr_start", 1.0))
         ratio = float(self.cfg.get("final_lr_end", 1.0)) / lr_start
         budget = Budget(iterations, seconds, float(self.cfg.get("densify_until", 0.0)))
-        try:
-            with torch_threads(self._threads("final_threads")):  # tracking has ended
+        with torch_threads(self._threads("final_threads")):  # tracking has ended
+            try:
                 for factor, share in phases:
                     if share <= 0:
                         continue
@@ -75,10 +75,10 @@ class MapTraining:
                         lr_start * ratio ** (budget.spent + share),
                     )
                     self._optimize(self.views, factor, budget.phase(share), bar, decay, on_step)
-        finally:
-            bar.close()
-            self.stats.final_s += time.perf_counter() - t
-            self.stats.final_steps += budget.done
+            finally:  # an interrupt keeps the map as it stands, and its counts
+                bar.close()
+                self.stats.final_s += time.perf_counter() - t
+                self.stats.final_steps += budget.done
             self.stats.keyframe_psnr = self.keyframe_psnr()
 
     def _render_view(
