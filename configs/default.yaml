@@ -91,7 +91,7 @@ mapping:
   lr_translation: 2.0e-4    # per step, x median scene depth
   densify_every: 50         # steps between clone / split / prune rounds (0: none) ...
   densify_until: 0.6        # ... over this first share of a refinement's budget (0: none)
-  densify_grad: 2.0e-4      # mean view-space gradient (normalized image units) that densifies
+  densify_grad: 1.0e-3      # mean view-space gradient (normalized image units) that densifies
   clone_scale: 0.01         # Gaussians smaller than this (x scene depth) are cloned, larger split
   prune_scale: 0.5          # Gaussians larger than this (x scene depth) are removed
   max_gaussians: 300000     # cap on the map's Gaussian count

@@ -24,7 +24,7 @@ SPLIT_SHRINK = 1.6  # 3DGS: split Gaussians take 1/1.6 of the parent's scale
 
 @dataclass
 class DensityConfig:
-    grad_threshold: float = 2e-4  # mean view-space gradient (normalized coordinates) to densify
+    grad_threshold: float = 1e-3  # mean view-space gradient (normalized coordinates) to densify
     clone_scale: float = 0.01  # largest scale (x scene depth) below which a Gaussian is cloned
     max_scale: float = 0.5  # Gaussians larger than this (x scene depth) are removed
     max_anisotropy: float = 20.0  # largest / smallest scale above which the penalty applies

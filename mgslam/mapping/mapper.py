@@ -99,21 +99,21 @@ class Mapper(MapTraining):
         self.background = torch.zeros(3, device=self.device)
         c = self.cfg
         self.cameras = CameraParams(
-            exposure=str(c.get("exposure", "none")),
-            refine_poses=bool(c.get("refine_poses", False)),
-            lr_exposure=float(c.get("lr_exposure", 0.01)),
-            lr_rotation=float(c.get("lr_rotation", 1e-3)),
-            lr_translation=float(c.get("lr_translation", 1e-3)),
+            exposure=str(c["exposure"]),
+            refine_poses=bool(c["refine_poses"]),
+            lr_exposure=float(c["lr_exposure"]),
+            lr_rotation=float(c["lr_rotation"]),
+            lr_translation=float(c["lr_translation"]),
             device=self.device,
         )
         self.density = DensityControl(
             DensityConfig(
-                grad_threshold=float(c.get("densify_grad", 2e-4)),
-                clone_scale=float(c.get("clone_scale", 0.01)),
-                max_scale=float(c.get("prune_scale", 0.5)),
-                max_anisotropy=float(c.get("max_anisotropy", 20.0)),
+                grad_threshold=float(c["densify_grad"]),
+                clone_scale=float(c["clone_scale"]),
+                max_scale=float(c["prune_scale"]),
+                max_anisotropy=float(c["max_anisotropy"]),
                 min_opacity=float(c["prune_opacity"]),
-                cap=int(c.get("max_gaussians", 300_000)),
+                cap=int(c["max_gaussians"]),
             ),
             torch.Generator().manual_seed(seed),
         )
@@ -347,14 +347,14 @@ class Mapper(MapTraining):
         """A keyframe the map learns from in its window: one that sees enough the last mapping
         keyframe did not (its patches' share inside this view below ``keyframe_overlap``), or
         moved more than ``keyframe_translation`` x the scene depth from it."""
-        overlap_max = float(self.cfg.get("keyframe_overlap", 1.0))
+        overlap_max = float(self.cfg["keyframe_overlap"])
         mapping = self._mapping_views()
         if not mapping or overlap_max >= 1.0:
             return True
         last = mapping[-1]
         last_pose = self.poses[last.frame]
         moved = np.linalg.norm(pose[:3, 3] - last_pose[:3, 3])
-        if moved > float(self.cfg.get("keyframe_translation", 0.1)) * (self.scene_depth or 1.0):
+        if moved > float(self.cfg["keyframe_translation"]) * (self.scene_depth or 1.0):
             return True
         share = covisible_share(last.patch_xy, last.patch_depth, last_pose, pose, self.intr)
         return share < overlap_max

@@ -63,7 +63,7 @@ class MapTraining:
         )
         lr_start = float(self.cfg.get("final_lr_start", 1.0))
         ratio = float(self.cfg.get("final_lr_end", 1.0)) / lr_start
-        budget = Budget(iterations, seconds, float(self.cfg.get("densify_until", 0.0)))
+        budget = Budget(iterations, seconds, float(self.cfg["densify_until"]))
         with torch_threads(self._threads("final_threads")):  # tracking has ended
             try:
                 for factor, share in phases:
@@ -109,9 +109,9 @@ class MapTraining:
         c = self.cfg
         unit = self.scene_depth or 1.0
         ssim_w, scale_w = float(c["ssim_weight"]), float(c["scale_weight"])
-        aniso_w, aniso_max = float(c.get("anisotropy_weight", 0.0)), self.density.cfg.max_anisotropy
-        exposure_w, pose_w = float(c.get("exposure_prior", 0.0)), float(c.get("pose_prior", 0.0))
-        every = int(c.get("densify_every", 0))
+        aniso_w, aniso_max = float(c["anisotropy_weight"]), self.density.cfg.max_anisotropy
+        exposure_w, pose_w = float(c["exposure_prior"]), float(c["pose_prior"])
+        every = int(c["densify_every"])
         order: list[int] = []
         last = time.perf_counter()
         done = 0
