@@ -6,6 +6,8 @@ data:
   height: 480
   stride: 1             # use every k-th frame
   max_frames: 0         # 0: all frames
+  max_skipped: 0.5      # the run ends (one line) once more than this share of frames could
+                        # not be read whole (each is skipped and listed in summary.json)
 
 frontend:
   patches_per_frame: 96     # DPVO default

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from mgslam.errors import MgslamError
+
 REFERENCE_WIDTH = 640.0  # px: the image width pixel thresholds of the configs are given for
 
 
@@ -63,3 +65,15 @@ class Intrinsics:
     def undistorted(self) -> Intrinsics:
         """The same intrinsics without distortion (the target of undistortion)."""
         return replace(self, distortion=())
+
+
+def checked(intrinsics: Intrinsics, source: object = None) -> Intrinsics:
+    """``intrinsics`` where its principal point lies inside the image, else MgslamError naming
+    ``source`` (the calibration file)."""
+    k = intrinsics
+    if not (0.0 < k.cx < k.width and 0.0 < k.cy < k.height):
+        raise MgslamError(
+            f"principal point ({k.cx:g}, {k.cy:g}) lies outside the {k.width}x{k.height} image",
+            None if source is None else str(source),
+        )
+    return k

@@ -27,11 +27,16 @@ from mgslam.errors import MgslamError
 
 
 def _config_dir() -> Traversable:
-    """Where the YAML files are: the ``mgslam.configs`` package data, else the checkout's folder.
+    """Where the YAML files are: the ``configs/`` folder of the checkout this package is in,
+    else the ``mgslam.configs`` package data.
 
-    The fallback serves a source checkout on ``sys.path`` and an editable install made before
-    pyproject.toml mapped ``configs/`` onto ``mgslam.configs``: neither can import it.
+    The checkout's own folder comes first: a second checkout (a git worktree) on ``sys.path``
+    beside an editable install of another would else read the other's defaults. It also serves
+    an editable install made before pyproject.toml mapped ``configs/`` onto ``mgslam.configs``.
     """
+    local = Path(__file__).resolve().parents[1] / "configs"
+    if (local / "default.yaml").is_file():
+        return local
     try:
         return resources.files("mgslam.configs")
     except ModuleNotFoundError:
@@ -81,6 +86,7 @@ class DataConfig:
     height: int = _f(lo=16)
     stride: int = _f(lo=1)
     max_frames: int = _f(lo=0)
+    max_skipped: float = _f(**FRACTION)
 
 
 @dataclass(frozen=True)

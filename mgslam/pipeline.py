@@ -24,6 +24,17 @@ from mgslam.frontend.tracker import KeyframeListener, Tracker
 from mgslam.mapping.render_sampler import RenderGuidedSampler
 
 
+def needs_torch(config: Mapping[str, Any]) -> bool:
+    """Whether a part of the configured pipeline runs on torch (mapping, a torch patch flow,
+    the CLIP loop closer)."""
+    flow = config["flow"]
+    return bool(
+        config["mapping"]["enabled"]
+        or config["loop"]["enabled"]
+        or runs_on_torch(flow["kind"], flow)
+    )
+
+
 @dataclass
 class Pipeline:
     """The parts of one run: ``mapper`` and ``closer`` are None where the config turns them off."""

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import resource
-import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,19 +14,22 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from mgslam import interrupts
 from mgslam.atomic import write_json
 from mgslam.backend.snapshot import save_snapshot
 from mgslam.config import Config
-from mgslam.data.base import SequenceReader, select_frames
+from mgslam.data.base import SequenceReader, check_skipped, select_frames, skipped_frames
 from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.rotation_only import RotationOnlyTracker
 from mgslam.frontend.tracker import KeyframeListener, Tracker
-from mgslam.pipeline import Pipeline, build_pipeline
+from mgslam.pipeline import Pipeline, build_pipeline, needs_torch
+from mgslam.runfolder import RunFolder
 from mgslam.trajectory import Trajectory, write_tum
 
-CHECKPOINT_FRAMES = 100  # the trajectory so far is rewritten every this many frames
+CHECKPOINT_FRAMES = 100  # a partial run is published every this many frames
+CHECKPOINT_SECONDS = 5.0  # or after this many seconds, whichever comes first
 
 
 @dataclass
@@ -53,45 +55,104 @@ def run_slam(
     progress: bool = True,
     source: dict[str, Any] | None = None,
     listeners: Sequence[KeyframeListener] = (),
+    overwrite: bool = True,
 ) -> RunResult:
     """Track ``reader``'s frames with the configured backend and write the run folder.
 
-    ``source`` (e.g. the calibration and ground-truth files given) is recorded with the input in
-    the summary, so ``mgslam render`` and ``eval-map`` can open the frames again. ``listeners``
-    are called with every confirmed keyframe (a live viewer, for example).
+    The folder is written as one unit (``mgslam.runfolder``): it holds the previous run, a
+    checkpoint of this one (``"partial": true``, where it held no complete run) or this run
+    complete; ``overwrite`` False refuses a folder that holds a run. Ctrl-C or SIGTERM keeps
+    what was tracked (``mgslam.interrupts``). ``source`` (e.g. the calibration and ground-truth
+    files given) is recorded with the input in the summary, so ``mgslam render`` and
+    ``eval-map`` can open the frames again. ``listeners`` are called with every confirmed
+    keyframe (a live viewer, for example).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    data = config["data"]
-    parts = build_pipeline(
-        config, reader.intrinsics, listeners, frame_rate=reader.frame_rate(data["stride"])
-    )
-    tracker = parts.tracker
-    _pin_threads_and_seed(config["run"]["threads"], config["run"]["seed"])
-    expected = len(range(0, len(reader), max(data["stride"], 1)))
-    if data["max_frames"]:
-        expected = min(expected, data["max_frames"])
-    frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
-    # reading ahead waits while the patch flow runs on both cores (measured, 200 frames: 4 to 5 %
-    # more frames/s on fr1/xyz and the loop room; the coarse alignment 3.8 against 5.4 ms)
-    tracker.on_flow_done = frames.release
-    run = _track_frames(tracker, frames, out_dir, expected, progress)
-    _finish_tracking(parts, run.failure)
-    elapsed = time.perf_counter() - run.started
-    if run.processed == 0:
-        raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
-    mapping = None
-    if parts.mapper is not None:
-        from mgslam.mapping.mapper import finish_map
-
-        mapping = finish_map(
-            parts.mapper, tracker, out_dir, refine=not run.interrupted, progress=progress
+    with interrupts.handling() as stop, RunFolder(out_dir, overwrite) as folder:
+        data = config["data"]
+        _pin_threads_and_seed(config, config["run"]["threads"], config["run"]["seed"])
+        parts = build_pipeline(
+            config, reader.intrinsics, listeners, frame_rate=reader.frame_rate(data["stride"])
         )
+        if parts.mapper is not None:
+            stop.on_request(parts.mapper.halt.set)
+        expected = len(range(0, len(reader), max(data["stride"], 1)))
+        if data["max_frames"]:
+            expected = min(expected, data["max_frames"])
+        frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
+        # reading ahead waits while the patch flow runs on both cores (measured, 200 frames: 4 to
+        # 5 % more frames/s on fr1/xyz and the loop room; the coarse alignment 3.8 against 5.4 ms)
+        parts.tracker.on_flow_done = frames.release
+        job = _Job(reader, config, parts, folder, source)
+        with stop.during("tracking"):
+            run = _track_frames(job, frames, expected, progress, stop)
+        if run.processed == 0:
+            raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
+        mapping, aborted = _finish(job, run, stop, progress)
+        run.interrupted = run.interrupted or stop.requested
+        with stop.during("writing"):
+            if aborted:  # a second interrupt: the trajectory as tracking left it
+                result = _write_tracked(job, run, folder.staging)
+            else:
+                result = _write_outputs(job, run, mapping, folder.staging)
+            folder.publish()
+    result.out_dir = folder.target
+    if run.failure is not None:
+        raise run.failure
+    if run.interrupted:
+        raise KeyboardInterrupt
+    return result
+
+
+@dataclass
+class _Job:
+    """What one run works with: input, config, pipeline and run folder."""
+
+    reader: SequenceReader
+    config: Config
+    parts: Pipeline
+    folder: RunFolder
+    source: dict[str, Any] | None
+
+
+def _finish(
+    job: _Job, run: _Tracking, stop: interrupts.Interrupts, progress: bool
+) -> tuple[dict[str, Any] | None, bool]:
+    """The last optimization, loops and map refinement; the mapping figures, and True where a
+    second interrupt cut them short (then only the tracked trajectory is written)."""
+    parts = job.parts
+    try:
+        with stop.during("finishing"):
+            _finish_tracking(parts, run.failure is not None or run.interrupted)
+            if parts.mapper is None:
+                return None, False
+            from mgslam.mapping.mapper import finish_map
+
+            refine = not (run.interrupted or stop.requested)
+            return finish_map(
+                parts.mapper, parts.tracker, job.folder.staging, refine=refine, progress=progress
+            ), False
+    except KeyboardInterrupt:
+        run.interrupted = True
+        if parts.closer is not None:
+            with contextlib.suppress(Exception):
+                parts.closer.close()
+        return None, True
+
+
+def _write_outputs(
+    job: _Job, run: _Tracking, mapping: dict[str, Any] | None, out_dir: Path
+) -> RunResult:
+    """Trajectories, snapshot, evaluation, loop index and summary.json into ``out_dir``."""
+    reader, config, parts = job.reader, job.config, job.parts
+    tracker = parts.tracker
+    data = config["data"]
+    elapsed = time.perf_counter() - run.started
     trajectory, keyframes, run.rotation_only = _final_trajectories(tracker, run.rotations)
     write_tum(out_dir / "trajectory.tum", trajectory)
     write_tum(out_dir / "keyframes.tum", keyframes)
     save_snapshot(out_dir / "graph.npz", tracker)
     summary = _summary(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
-    summary["input"] = _input_record(reader, data, source)
+    summary["input"] = _input_record(reader, data, job.source)
     if mapping is not None:
         summary["mapping"] = mapping
     gt = reader.ground_truth()
@@ -105,11 +166,57 @@ def run_slam(
     else:
         summary["error"] = f"{type(run.failure).__name__}: {run.failure}"
     write_json(out_dir / "summary.json", summary)
-    if run.failure is not None:
-        raise run.failure
-    if run.interrupted:
-        raise KeyboardInterrupt
     return RunResult(out_dir, trajectory, keyframes, summary)
+
+
+def _write_tracked(job: _Job, run: _Tracking, out_dir: Path) -> RunResult:
+    """The trajectories as tracking left them and summary.json (no snapshot, map or loops)."""
+    assert run.tracked is not None
+    trajectory, keyframes = run.tracked
+    write_tum(out_dir / "trajectory.tum", trajectory)
+    write_tum(out_dir / "keyframes.tum", keyframes)
+    summary = _tracked_summary(job, run, trajectory, keyframes)
+    summary["aborted"] = "interrupted again while finishing: trajectories only"
+    write_json(out_dir / "summary.json", summary)
+    return RunResult(out_dir, trajectory, keyframes, summary)
+
+
+def _tracked_summary(
+    job: _Job, run: _Tracking, trajectory: Trajectory, keyframes: Trajectory
+) -> dict[str, Any]:
+    """summary.json of the frames tracked so far (checkpoints and cut-short runs)."""
+    elapsed = time.perf_counter() - run.started
+    summary = _summary(
+        job.reader, job.config, job.parts, run, elapsed, len(trajectory), len(keyframes)
+    )
+    summary["input"] = _input_record(job.reader, job.config["data"], job.source)
+    summary["lost_segments"] = _segments(summary["lost_frames"])
+    return summary
+
+
+def _tracked_poses(
+    tracker: Tracker, rotations: RotationOnlyTracker
+) -> tuple[Trajectory, Trajectory]:
+    """The finite poses of every frame and keyframe so far (rotation-only before tracking
+    initializes), without touching the tracker's state."""
+    if not tracker.initialized:
+        return rotations.trajectory(), _no_poses()
+    return _finite_poses(tracker.trajectory())[0], _finite_poses(tracker.keyframe_trajectory())[0]
+
+
+def _checkpoint(job: _Job, run: _Tracking) -> None:
+    """Publish the frames tracked so far as a partial run (where the target holds no run)."""
+    trajectory, keyframes = _tracked_poses(job.parts.tracker, run.rotations)
+
+    def write(folder: Path) -> None:
+        write_tum(folder / "trajectory.tum", trajectory)
+        write_tum(folder / "keyframes.tum", keyframes)
+        summary = _tracked_summary(job, run, trajectory, keyframes)
+        summary["partial"] = True
+        write_json(folder / "summary.json", summary)
+
+    job.folder.checkpoint(write)
+    run.last_checkpoint = time.perf_counter()
 
 
 def _warn_about_tracking(
@@ -145,15 +252,16 @@ def _warn_about_tracking(
         )
 
 
-def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
-    """The tracker's last window, then the loop closer's last loops (none after an error)."""
+def _finish_tracking(parts: Pipeline, cut_short: bool) -> None:
+    """The tracker's last window, then the loop closer's last loops (none after an error or an
+    interrupt)."""
     tracker = parts.tracker
     if tracker.initialized:
         tracker.finish()
     if parts.closer is not None:
-        if failure is None:  # the last loops, then poses
+        if not cut_short:  # the last loops, then poses
             parts.closer.finish(tracker if tracker.initialized else None)
-        else:  # no more optimization after an error: the outputs keep what was tracked
+        else:  # no more loop search: the outputs keep what was tracked
             parts.closer.close()
 
 
@@ -178,24 +286,31 @@ class _Tracking:
     interrupted: bool = False
     failure: Exception | None = None
     rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
+    last_checkpoint: float = 0.0  # perf_counter of the last checkpoint
+    tracked: tuple[Trajectory, Trajectory] | None = None  # the poses when tracking ended
 
 
 def _track_frames(
-    tracker: Tracker, frames: Prefetcher, out_dir: Path, expected: int, progress: bool
+    job: _Job, frames: Prefetcher, expected: int, progress: bool, stop: interrupts.Interrupts
 ) -> _Tracking:
-    """Feed ``frames`` to ``tracker`` until they end, Ctrl-C, or an error (kept, not raised)."""
+    """Feed ``frames`` to the tracker until they end, an interrupt, or an error (kept, not
+    raised); a checkpoint after the first frame, then every CHECKPOINT_FRAMES frames or
+    CHECKPOINT_SECONDS, whichever comes first."""
+    tracker = job.parts.tracker
     run = _Tracking(
         started=time.perf_counter(), rotations=RotationOnlyTracker(tracker.intrinsics.K)
     )
     bar = tqdm(total=expected, unit="frame", desc="tracking", disable=not progress, file=sys.stderr)
-    stop = _DeferredInterrupt()
+    share = float(job.config["data"]["max_skipped"])
     try:
+        ended = False
         while not stop.requested:
             t = time.perf_counter()
             frames.hold()
             frame = next(frames, None)
             run.read_time += time.perf_counter() - t
             if frame is None:
+                ended = True
                 break
             if not tracker.initialized:
                 run.rotations.add(frame.index, frame.timestamp, to_grey(frame.image))
@@ -205,13 +320,21 @@ def _track_frames(
             if run.processed == 1:
                 run.first_frame_at = time.time()
             bar.update(1)
-            if run.processed % CHECKPOINT_FRAMES == 0:
-                _checkpoint(tracker, out_dir)
+            since = time.perf_counter() - run.last_checkpoint
+            if (
+                run.processed == 1
+                or run.processed % CHECKPOINT_FRAMES == 0
+                or since >= CHECKPOINT_SECONDS
+            ):
+                _checkpoint(job, run)
             if run.processed % 10 == 0:
                 bar.set_postfix(
                     kf=len(tracker.keyframes),
                     fps=f"{run.processed / (time.perf_counter() - run.started):.1f}",
                 )
+            check_skipped(job.reader, run.processed, share, final=False)
+        if ended:
+            check_skipped(job.reader, run.processed, share, final=True)
         run.interrupted = stop.requested
     except KeyboardInterrupt:
         run.interrupted = True
@@ -220,8 +343,9 @@ def _track_frames(
         run.failure = exc
     finally:
         frames.close()
-        stop.restore()
         bar.close()
+    if run.processed:
+        run.tracked = _tracked_poses(tracker, run.rotations)
     return run
 
 
@@ -314,7 +438,7 @@ def _summary(
         "relocated_frames": tracker.stats.relocated,
         "joins": tracker.stats.joins,
         "interrupted": run.interrupted,
-        "skipped_frames": list(getattr(reader, "skipped", [])),
+        "skipped_frames": skipped_frames(reader),
         "variables": backend.num_variables(),
         "factors": backend.num_factors(),
         "edges": int(sum(len(e.patches) for e in tracker.graph.edges.values())),
@@ -350,45 +474,21 @@ def _input_record(
     }
 
 
-def _pin_threads_and_seed(threads: int, seed: int) -> None:
-    """``run.threads`` > 0 pins OpenCV (and torch, where loaded) to that many threads; OpenCV's
-    RANSAC generator restarts from ``seed`` so runs in one process repeat. numpy's BLAS reads
-    OMP_NUM_THREADS/OPENBLAS_NUM_THREADS at import: set those in the environment."""
+def _pin_threads_and_seed(config: Config, threads: int, seed: int) -> None:
+    """``run.threads`` > 0 pins OpenCV and torch to that many threads, before any part of the
+    pipeline starts a thread (torch is imported here where a part runs on it, so no worker
+    thread is importing it meanwhile); OpenCV's RANSAC generator restarts from ``seed`` so runs
+    in one process repeat. numpy's BLAS reads OMP_NUM_THREADS/OPENBLAS_NUM_THREADS at import:
+    set those in the environment."""
     import cv2
 
     cv2.setRNGSeed(int(seed))
     if threads > 0:
         cv2.setNumThreads(int(threads))
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(int(threads))
+        if needs_torch(config) or "torch" in sys.modules:
+            import torch
 
-
-class _DeferredInterrupt:
-    """Ctrl-C while tracking ends the run after the current frame (so the tracker's state stays
-    consistent and the outputs can be written); a second Ctrl-C interrupts at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous: Any = None
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupt: stopping after this frame (Ctrl-C again to abort)", file=sys.stderr)
-
-    def restore(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
-
-
-def _checkpoint(tracker: Tracker, out_dir: Path) -> None:
-    """The trajectory so far, written atomically (what a killed run leaves behind)."""
-    if tracker.initialized:
-        write_tum(out_dir / "trajectory.tum", _finite_poses(tracker.trajectory())[0])
+            torch.set_num_threads(int(threads))
 
 
 def _finite_poses(

@@ -6,6 +6,7 @@ import mgslam  # noqa: F401 - before numpy: the SIMD level of the mgslam command
 
 # isort: split
 import functools
+import os
 import random
 import sys
 from collections.abc import Callable
@@ -19,6 +20,13 @@ from mgslam.data.frame import Frame
 from mgslam.data.memory import FrameList
 from mgslam.data.synthetic import build_scene, camera_path, render_view, synthetic_intrinsics
 from mgslam.trajectory import Trajectory
+
+# The suite's own cache of rendered sequences (the built-in one among them), never the user's
+# ~/.cache/mgslam: other mgslam processes on the machine neither see nor disturb it. It lives in
+# the checkout's .pytest_cache, so the built-in sequence is rendered once per checkout; the
+# commands the tests start in subprocesses inherit it.
+CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "mgslam-cache"
+os.environ["MGSLAM_CACHE"] = str(CACHE)
 
 TEST_SEED = 0
 RUN_FRAMES = 20  # frames of the tracked run folder (320x240, the built-in loop's start)

@@ -206,19 +206,10 @@ def _run(inputs: Inputs, seq: Path, *extra: str) -> list[str]:
     return ["run", str(seq), "--out", str(out), "--quiet", "--no-loop", "--no-map", *extra]
 
 
-def _corrupt_first(inputs: Inputs, truncate: bool) -> tuple[list[str], str]:
+def _outside_principal_point(inputs: Inputs) -> tuple[list[str], str]:
     seq = inputs.tum()
-    image = inputs.tum_frame(seq, 0)
-    data = image.read_bytes()
-    image.write_bytes(data[: len(data) // 2] if truncate else b"not an image at all")
-    return _run(inputs, seq), image.name
-
-
-def _changing_size(inputs: Inputs) -> tuple[list[str], str]:
-    seq = inputs.tum()
-    image = inputs.tum_frame(seq, 3)
-    cv2.imwrite(str(image), textured(3, 40, 30))
-    return _run(inputs, seq), image.name
+    (seq / "calibration.txt").write_text("40 40 31.5 60\n")  # cy below the 48-row image
+    return _run(inputs, seq), "calibration.txt"
 
 
 def _stamps(inputs: Inputs, second: str) -> tuple[list[str], str]:
@@ -277,9 +268,8 @@ BAD_INPUT: list[BadInput] = [
         "run: unknown --dataset",
         lambda i: (_run(i, i.tum(), "--dataset", "nuscenes"), "unknown dataset kind"),
     ),
-    BadInput("run: corrupt image", lambda i: _corrupt_first(i, truncate=False)),
-    BadInput("run: truncated image", lambda i: _corrupt_first(i, truncate=True)),
-    BadInput("run: image of changing size", _changing_size),
+    # (a corrupt, truncated, missing or resized frame is skipped: tests/fault_cases.py)
+    BadInput("run: principal point outside the image", _outside_principal_point),
     BadInput("run: non-monotonic timestamps", lambda i: _stamps(i, "50.0")),
     BadInput("run: duplicated timestamps", lambda i: _stamps(i, "same")),
     BadInput("run: corrupt video", lambda i: _video(i)),
@@ -558,7 +548,8 @@ def check_corrupt_frame_skipped(inputs: Inputs) -> Result:
     warnings = [line for line in call.err_lines if "skipping frame 4" in line]
     ok = call.code == 0 and len(warnings) == 1 and bad.name in warnings[0]
     summary = json.loads((out / "summary.json").read_text()) if ok else {}
-    ok = ok and summary.get("skipped_frames") == [4] and summary.get("frames") == 7
+    skipped = [s["frame"] for s in summary.get("skipped_frames", [])]
+    ok = ok and skipped == [4] and summary.get("frames") == 7
     outcome = warnings[0] if warnings else f"exit {call.code}: {call.crash or call.err_lines}"
     return Result("reader: corrupt frame mid-sequence", ok, outcome[:160], "7 of 8 frames tracked")
 
@@ -779,7 +770,10 @@ class Interrupting(FrameList):
 
 
 def _leftovers(folder: Path) -> list[str]:
-    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
+    """Temporary files in ``folder`` and staging folders or a lock beside it."""
+    inside = [p.name for p in folder.iterdir() if p.name.endswith(".tmp")]
+    beside = [p.name for p in folder.parent.glob(f".{folder.name}.*")]
+    return sorted(inside + beside)
 
 
 def check_interrupt(work: Path, base: FrameList, at: int = 20) -> Result:
@@ -851,13 +845,20 @@ def check_hard_kill(work: Path, base: FrameList, at: int = 23, every: int = 10) 
     finally:
         slam.CHECKPOINT_FRAMES = saved
     traj = read_tum(out / "trajectory.tum")
-    expected = (at // every) * every
-    ok = len(traj) == expected and not _leftovers(out) and bool(np.all(np.isfinite(traj.poses)))
+    summary = json.loads((out / "summary.json").read_text())
+    expected = (at // every) * every  # or later, where a checkpoint came after CHECKPOINT_SECONDS
+    ok = (
+        summary.get("partial") is True
+        and expected <= summary["frames"] <= at
+        and len(traj) == summary["frames"]
+        and not _leftovers(out)
+        and bool(np.all(np.isfinite(traj.poses)))
+    )
     return Result(
         "crash safety: hard kill",
         ok,
         f"checkpoint every {every} frames",
-        f"trajectory.tum holds {len(traj)} poses (killed at frame {at})",
+        f"a partial run of {len(traj)} poses (killed at frame {at})",
     )
 
 

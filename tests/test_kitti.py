@@ -243,8 +243,13 @@ def test_unreadable_images(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     reader = KittiReader(root)
     assert [f.index for f in reader] == [0, 1, 3] and reader.skipped == [2]
     assert "skipping frame 2" in capsys.readouterr().err
-    (root / "image_0" / "000000.png").write_bytes(b"")
-    with pytest.raises(MgslamError, match="000000.png: unreadable or corrupt image"):
+    (root / "image_0" / "000000.png").write_bytes(b"")  # the first: skipped like the others
+    reader = KittiReader(root)
+    assert [f.index for f in reader] == [1, 3] and reader.skipped == [0, 2]
+    assert "000000.png: unreadable or corrupt image" in reader.skip_reasons[0]
+    (root / "image_0" / "000001.png").write_bytes(b"")
+    (root / "image_0" / "000003.png").write_bytes(b"")
+    with pytest.raises(MgslamError, match="000000.png: none of the first 4 frames reads whole"):
         KittiReader(root)
 
 
@@ -269,8 +274,9 @@ def test_count_mismatches_and_bad_times(tmp_path: Path) -> None:
     (root / "times.txt").unlink()
     other = make_kitti(tmp_path / "other", count=1, size=(RAW_W + 2, RAW_H))
     (root / "image_0" / "000004.png").write_bytes((other / "image_0" / "000000.png").read_bytes())
-    with pytest.raises(MgslamError, match="000004.png: image is 126x38, expected 124x38"):
-        list(KittiReader(root))
+    reader = KittiReader(root)
+    assert 4 not in [f.index for f in reader]
+    assert "000004.png: image is 126x38, expected 124x38" in reader.skip_reasons[4]
 
 
 # --- the real development clip ---------------------------------------------------------------

@@ -264,14 +264,15 @@ def test_tum_unknown_camera_asks_for_calib(tmp_path: Path) -> None:
         TumReader(root, W, H)
 
 
-def test_tum_rgb_txt_names_missing_file(tmp_path: Path) -> None:
+def test_tum_file_listed_but_missing_is_skipped_when_read(tmp_path: Path) -> None:
     root = tmp_path / "rgbd_dataset_freiburg3_x"
     make_tum(root, comments=2)
-    (root / "rgb" / "1305031102.241304.png").unlink()  # frame 2, on line 5 of rgb.txt
-    with pytest.raises(MgslamError) as info:
-        TumReader(root, W, H)
-    assert f"{root / 'rgb.txt'}:5" in str(info.value)
-    assert "1305031102.241304.png" in str(info.value)
+    missing = root / "rgb" / "1305031102.241304.png"  # frame 2, on line 5 of rgb.txt
+    missing.unlink()
+    reader = TumReader(root, W, H)
+    assert len(reader) == len(list(reader)) + 1
+    assert reader.skipped == [2]
+    assert "does not exist" in reader.skip_reasons[2] and str(missing) in reader.skip_reasons[2]
 
 
 def test_tum_rgb_txt_bad_lines(tmp_path: Path) -> None:
@@ -313,13 +314,23 @@ def test_iteration_is_lazy_and_corrupt_image_is_skipped(tmp_path: Path, capsys) 
     assert len(warning) == 1 and "skipping frame 2" in warning[0] and str(paths[2]) in warning[0]
 
 
-def test_image_of_other_size_fails_on_iteration(tmp_path: Path) -> None:
+def test_image_of_other_size_is_skipped_on_iteration(tmp_path: Path) -> None:
     root = tmp_path / "rgbd_dataset_freiburg3_size"
     make_tum(root)
     reader = TumReader(root, W, H)
     write_image(reader.paths[3], textured(5, width=40, height=30))
-    with pytest.raises(MgslamError, match="40x30"):
-        list(reader)
+    assert [f.index for f in reader] == [i for i in range(len(reader)) if i != 3]
+    assert reader.skipped == [3] and "40x30" in reader.skip_reasons[3]
+
+
+def test_damaged_first_frame_is_skipped_and_the_size_taken_from_the_next(tmp_path: Path) -> None:
+    root = tmp_path / "rgbd_dataset_freiburg3_first"
+    make_tum(root)
+    first = sorted((root / "rgb").iterdir())[0]
+    first.write_bytes(first.read_bytes()[:100])  # a truncated PNG
+    reader = TumReader(root, W, H)
+    assert [f.index for f in reader][0] == 1
+    assert reader.skipped == [0] and "truncated PNG" in reader.skip_reasons[0]
 
 
 # --- EuRoC ------------------------------------------------------------------------------------
@@ -383,8 +394,9 @@ def test_euroc_csv_errors(tmp_path: Path) -> None:
     csv = tmp_path / "seq" / "mav0" / "cam0" / "data.csv"
     lines = csv.read_text().splitlines()
     csv.write_text("\n".join([*lines, "1503715273262142976,missing.png"]) + "\n")
-    with pytest.raises(MgslamError, match=r"data\.csv:6: image data/missing\.png does not exist"):
-        EurocReader(tmp_path / "seq", W, H)
+    reader = EurocReader(tmp_path / "seq", W, H)  # a listed image that is missing: skipped
+    assert len(list(reader)) == len(reader) - 1 and reader.skipped == [len(reader) - 1]
+    assert "missing.png: image does not exist" in reader.skip_reasons[len(reader) - 1]
     csv.write_text(lines[0] + "\n")
     with pytest.raises(MgslamError, match="no frames"):
         open_sequence(tmp_path / "seq")

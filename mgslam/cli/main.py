@@ -14,10 +14,12 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
-from mgslam import __version__
+from mgslam import __version__, interrupts
 from mgslam.errors import MgslamError
+from mgslam.runfolder import warn_partial
 
 SUBCOMMANDS = ("run", "synth", "eval", "query", "graph", "export", "view", "render", "eval-map")
 
@@ -45,20 +47,51 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        status = args.func(args)
-    except MgslamError as exc:
-        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file the library did not name: still one line, the file in it
-        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"mgslam {args.command}: interrupted", file=sys.stderr)
-        return 130
+    """The command: Ctrl-C and SIGTERM are handled from the start (``mgslam.interrupts``)."""
+    with interrupts.handling() as stop:
+        command = "mgslam"
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command = f"mgslam {args.command}"
+            _note_partial_runs(args)
+            status = args.func(args)
+        except KeyboardInterrupt:
+            return _interrupted(command, stop)
+        except (MgslamError, OSError) as exc:  # OSError: a file the library did not name
+            if stop.requested:
+                return _interrupted(command, stop)
+            print(f"{command}: error: {exc}", file=sys.stderr)
+            return 2
+        except Exception:
+            # an interrupt inside an import or a C extension can surface as another error
+            # (open3d: ImportError "initialization failed")
+            if stop.requested:
+                return _interrupted(command, stop)
+            raise
     return int(status or 0)
+
+
+def _interrupted(command: str, stop: interrupts.Interrupts) -> int:
+    """One line; exit status 128 + the signal (130 for Ctrl-C)."""
+    print(f"{command}: interrupted", file=sys.stderr)
+    return stop.exit_status
+
+
+RUN_ARGUMENTS = ("run", "run_dir", "est")  # the arguments that name a run folder or its file
+
+
+def _note_partial_runs(args: argparse.Namespace) -> None:
+    """A note on stderr for each run folder (or file in one) the command reads that holds a
+    partial run (``mgslam.runfolder``); ``mgslam run`` writes runs and is left out."""
+    if args.command == "run":
+        return
+    for name in RUN_ARGUMENTS:
+        values = getattr(args, name, None)
+        for value in values if isinstance(values, list) else [values]:
+            if isinstance(value, str | os.PathLike):
+                path = Path(value)
+                warn_partial(path if path.is_dir() else path.parent)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,7 @@ from pathlib import Path
 
 from mgslam.device import DEVICES
 from mgslam.errors import MgslamError
-
-RUN_MARKER = "summary.json"
+from mgslam.runfolder import check_target
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -119,23 +118,24 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
 
 
 def prepare_out_dir(out: Path, overwrite: bool) -> Path:
-    """Create the run folder, refusing one that holds a run unless ``overwrite``."""
+    """Check early (before frames are read) that ``out`` may receive the run: not a file, no run
+    in it unless ``overwrite``, its parent writable. ``run_slam`` checks again under the lock
+    and writes the folder beside it (``mgslam.runfolder``)."""
     if out.exists() and not out.is_dir():
         raise MgslamError("output path exists and is not a folder", out)
-    if (out / RUN_MARKER).exists() and not overwrite:
-        raise MgslamError("output folder already holds a run (use --overwrite)", out)
+    parent = out.absolute().parent
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise MgslamError(f"cannot create output folder: {exc.strerror}", out) from None
-    if not os.access(out, os.W_OK):
-        raise MgslamError("output folder is not writable", out)
-    try:  # access() says yes to root on read-only or special file systems: try a real file
-        fd, probe = tempfile.mkstemp(dir=out, prefix=".mgslam-probe-")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise MgslamError(f"output folder is not writable: {exc.strerror}", out) from None
+    for place in (parent, out) if out.is_dir() else (parent,):
+        try:  # access() says yes to root on read-only or special file systems: try a real file
+            fd, probe = tempfile.mkstemp(dir=place, prefix=".mgslam-probe-")
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as exc:
+            raise MgslamError(f"output folder is not writable: {exc.strerror}", out) from None
+    check_target(out, overwrite)
     return out
 
 
@@ -177,7 +177,13 @@ def main(args: argparse.Namespace) -> int:
         recording.spawn()
         listeners.append(LiveView(recording))
     result = run_slam(
-        reader, config, out, progress=not args.quiet, source=source, listeners=listeners
+        reader,
+        config,
+        out,
+        progress=not args.quiet,
+        source=source,
+        listeners=listeners,
+        overwrite=args.overwrite,
     )
     _report(result.summary, config["loop"]["enabled"])
     print(f"wrote {out}")

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from mgslam.camera import Intrinsics
+from mgslam.camera import Intrinsics, checked
 from mgslam.data.folder import ImageListReader, calib_intrinsics, load_gt
 from mgslam.errors import MgslamError
 from mgslam.trajectory import Trajectory, read_euroc_csv
@@ -85,7 +85,7 @@ def parse_sensor(path: Path) -> tuple[Intrinsics, np.ndarray]:
     t_bs = np.asarray(_numbers(data, "T_BS", 16, path)).reshape(4, 4)
     if width <= 0 or height <= 0 or fx <= 0 or fy <= 0:
         raise MgslamError("resolution and focal lengths must be positive", path)
-    return Intrinsics(fx, fy, cx, cy, int(width), int(height), distortion), t_bs
+    return checked(Intrinsics(fx, fy, cx, cy, int(width), int(height), distortion), path), t_bs
 
 
 def find_cam0(root: Path) -> Path:
@@ -119,9 +119,7 @@ def read_camera_csv(path: Path) -> tuple[list[Path], np.ndarray]:
             raise MgslamError(f"timestamp {parts[0]!r} is not an integer", path, number) from None
         if nanos and ns <= nanos[-1]:
             raise MgslamError("timestamps are not strictly increasing", path, number)
-        image = path.parent / "data" / parts[1]
-        if not image.is_file():
-            raise MgslamError(f"image data/{parts[1]} does not exist", path, number)
+        image = path.parent / "data" / parts[1]  # a missing one is skipped when read
         nanos.append(ns)
         paths.append(image)
     if not paths:

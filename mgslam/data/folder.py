@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import os
 import re
-import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from mgslam.camera import Intrinsics
+from mgslam.camera import Intrinsics, checked
 from mgslam.data.base import ImagePreprocessor, SequenceReader, load_rgb
 from mgslam.data.calib import CALIB_FORMAT, read_calib
 from mgslam.data.frame import Frame
@@ -64,10 +63,33 @@ def image_size(path: Path) -> tuple[int, int]:
     return image.shape[1], image.shape[0]
 
 
+FIRST_READABLE = 30  # frames tried for the sequence's image size before it is refused
+
+
+def first_image_size(paths: Sequence[Path]) -> tuple[int, int]:
+    """(width, height) of the first of ``paths`` that reads whole (a damaged or missing first
+    frame is skipped later, like any other); MgslamError naming the first when none of the first
+    FIRST_READABLE does."""
+    first: MgslamError | None = None
+    for path in paths[:FIRST_READABLE]:
+        try:
+            return image_size(path)
+        except MgslamError as exc:
+            first = first or exc
+    assert first is not None
+    if len(paths) == 1:
+        raise first
+    raise MgslamError(
+        f"none of the first {min(len(paths), FIRST_READABLE)} frames reads whole "
+        f"(the first: {first})",
+        paths[0],
+    )
+
+
 def calib_intrinsics(calib: str | Path, width: int, height: int) -> Intrinsics:
     """Raw intrinsics of a ``width`` x ``height`` camera from a one-line calibration file."""
     fx, fy, cx, cy, distortion = read_calib(calib)
-    return Intrinsics(fx, fy, cx, cy, int(width), int(height), distortion)
+    return checked(Intrinsics(fx, fy, cx, cy, int(width), int(height), distortion), calib)
 
 
 def check_size(width: int, height: int) -> None:
@@ -168,19 +190,17 @@ class ImageListReader(DecodedReader):
         return len(self._paths)
 
     def __iter__(self) -> Iterator[Frame]:
-        """Frames in order; a corrupt or unreadable image after the first is skipped with a
-        one-line warning on stderr (its index is added to ``skipped``)."""
+        """Frames in order; a missing, corrupt or truncated image, or one of another size, is
+        skipped with a one-line warning on stderr (``skip``: its index and the reason)."""
         self.skipped = []
+        self.skip_reasons = {}
         for index, path in enumerate(self._paths):
             try:
-                rgb = load_rgb(path)
+                frame = self._frame(index, load_rgb(path), path)
             except MgslamError as exc:
-                if index == 0:
-                    raise
-                self.skipped.append(index)
-                print(f"warning: skipping frame {index}: {exc}", file=sys.stderr)
+                self.skip(index, str(exc))
                 continue
-            yield self._frame(index, rgb, path)
+            yield frame
 
 
 def _numeric_stems(paths: Sequence[Path]) -> np.ndarray | None:
@@ -262,7 +282,7 @@ class ImageFolderReader(ImageListReader):
             raise MgslamError(
                 "timestamps from file names are not strictly increasing", paths[bad[0] + 1]
             )
-        raw = calib_intrinsics(calib, *image_size(paths[0]))
+        raw = calib_intrinsics(calib, *first_image_size(paths))
         self._setup(paths, stamps, raw, ground_truth=load_gt(gt))
 
 

@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mgslam.camera import Intrinsics
+from mgslam.camera import Intrinsics, checked
 from mgslam.data.folder import (
     IMAGE_EXTENSIONS,
     ImageListReader,
     calib_intrinsics,
     check_rate,
+    first_image_size,
     image_files,
-    image_size,
     load_gt,
 )
 from mgslam.errors import MgslamError
@@ -202,14 +202,14 @@ class KittiReader(ImageListReader):
         if not paths:
             raise MgslamError(f"no frames: no {'/'.join(IMAGE_EXTENSIONS)} images", images)
         self.images = images
-        raw_w, raw_h = image_size(paths[0])
+        raw_w, raw_h = first_image_size(paths)
         offset = np.eye(4)
         if calib is not None:
             raw = calib_intrinsics(calib, raw_w, raw_h)
         else:
             p = read_projection(self.root / "calib.txt", row)
             fx, fy, cx, cy = (float(v) for v in (p[0, 0], p[1, 1], p[0, 2], p[1, 2]))
-            raw = Intrinsics(fx, fy, cx, cy, raw_w, raw_h)
+            raw = checked(Intrinsics(fx, fy, cx, cy, raw_w, raw_h), self.root / "calib.txt")
             offset = camera_offset(p)
         self.width, self.height = fitted_size(raw_w, raw_h, self.width, self.height)
         times = self.root / "times.txt"

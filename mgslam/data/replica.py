@@ -11,7 +11,7 @@ from mgslam.data.folder import (
     ImageListReader,
     calib_intrinsics,
     check_rate,
-    image_size,
+    first_image_size,
     load_gt,
     natural_key,
 )
@@ -81,7 +81,7 @@ class ReplicaReader(ImageListReader):
         stamps = np.arange(len(paths), dtype=np.float64) / rate
         raw = REPLICA_CAMERA
         if calib is not None:
-            raw = calib_intrinsics(calib, *image_size(paths[0]))
+            raw = calib_intrinsics(calib, *first_image_size(paths))
         if gt is not None:
             self._setup(paths, stamps, raw, ground_truth=load_gt(gt))
             return

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mgslam.camera import Intrinsics
+from mgslam.camera import Intrinsics, checked
 from mgslam.data.calib import read_matrix
 from mgslam.data.folder import (
     ImageListReader,
     calib_intrinsics,
     check_rate,
+    first_image_size,
     image_files,
-    image_size,
     load_gt,
 )
 from mgslam.errors import MgslamError
@@ -50,7 +50,7 @@ class ScannetReader(ImageListReader):
         if not paths:
             raise MgslamError("no frames: no images in color/", self.root)
         stamps = np.arange(len(paths), dtype=np.float64) / rate
-        width0, height0 = image_size(paths[0])
+        width0, height0 = first_image_size(paths)
         if calib is not None:
             raw = calib_intrinsics(calib, width0, height0)
         else:
@@ -60,7 +60,10 @@ class ScannetReader(ImageListReader):
                     "focal lengths must be positive",
                     self.root / "intrinsic" / "intrinsic_color.txt",
                 )
-            raw = Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width0, height0)
+            raw = checked(
+                Intrinsics(k[0, 0], k[1, 1], k[0, 2], k[1, 2], width0, height0),
+                self.root / "intrinsic" / "intrinsic_color.txt",
+            )
         if gt is not None:
             self._setup(paths, stamps, raw, ground_truth=load_gt(gt))
             return

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import shutil
+import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from mgslam.data.synthetic_room import build_scene
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, SyntheticScene
 from mgslam.errors import MgslamError
 from mgslam.geometry import look_at
+from mgslam.locks import FileLock
 from mgslam.trajectory import Trajectory, read_trajectory, write_tum
 
 __all__ = [
@@ -306,9 +308,9 @@ def render_sequence(
     """Render a synthetic TUM RGB-D sequence into the folder ``out`` and return it.
 
     ``exposure`` > 0 motion-blurs the colour frames (``mgslam.data.blur``), not the depths.
-    The folder appears complete or not at all (rendered into ``.<name>.tmp`` beside it, then
-    renamed). An existing non-empty ``out`` is refused unless ``overwrite`` is set and it holds a
-    previous synthetic sequence (a ``synthetic.json``).
+    The folder appears complete or not at all (rendered into a folder of this process's own
+    beside it, ``.<name>.*.tmp``, then renamed). An existing non-empty ``out`` is refused unless
+    ``overwrite`` is set and it holds a previous synthetic sequence (a ``synthetic.json``).
     """
     out = Path(out).expanduser()
     target = out.resolve()
@@ -352,11 +354,14 @@ def render_sequence(
     info.update({"exposure": float(exposure)} if exposure > 0 else {})
     if placement:
         info["placement"] = placement
-    tmp = target.parent / f".{target.name}.tmp"
     try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        (tmp / "rgb").mkdir(parents=True)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # a folder of this process's own: another rendering the same sequence keeps its own
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a dataset gets the usual modes
+        (tmp / "rgb").mkdir()
         (tmp / "depth").mkdir()
     except OSError as exc:
         raise MgslamError(f"cannot create the output folder: {exc.strerror or exc}", out) from None
@@ -466,15 +471,30 @@ def cached_sequence(
     height: int = 480,
     progress: bool = True,
 ) -> Path:
-    """``folder`` if it already holds this sequence complete, else render it there."""
+    """``folder`` if it already holds this sequence complete, else render it there.
+
+    Rendering holds ``.<name>.lock`` beside the folder (``mgslam.locks``): a second process
+    asking for the same sequence meanwhile waits, then uses the finished one.
+    """
     folder = Path(folder)
     expected = {"path": path, "frames_requested": frames, "rate": float(rate), "seed": seed}
     expected |= {"width": width, "height": height}
     if sequence_complete(folder, expected):
         return folder
-    return render_sequence(
-        folder, path, frames, rate, seed, width, height, progress, overwrite=True
-    )
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        lock = FileLock(folder.parent / f".{folder.name}.lock")
+        lock.acquire(wait=True)
+    except OSError as exc:
+        raise MgslamError(f"cannot lock the cache: {exc.strerror or exc}", folder) from None
+    try:
+        if sequence_complete(folder, expected):  # another process rendered it meanwhile
+            return folder
+        return render_sequence(
+            folder, path, frames, rate, seed, width, height, progress, overwrite=True
+        )
+    finally:
+        lock.release()
 
 
 def default_sequence_dir(cache_dir: str | Path | None = None) -> Path:

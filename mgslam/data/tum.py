@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mgslam.camera import Intrinsics
+from mgslam.camera import Intrinsics, checked
 from mgslam.data.calib import CALIB_FORMAT, read_calib
-from mgslam.data.folder import ImageListReader, calib_intrinsics, image_size, load_gt
+from mgslam.data.folder import ImageListReader, calib_intrinsics, first_image_size, load_gt
 from mgslam.errors import MgslamError
 from mgslam.trajectory import read_tum
 
@@ -32,7 +32,8 @@ def freiburg_number(name: str) -> int | None:
 def read_rgb_list(path: Path) -> tuple[list[Path], np.ndarray]:
     """Image paths and timestamps from an ``rgb.txt`` (``timestamp filename`` lines).
 
-    Every named file must exist and timestamps must increase; errors name the line.
+    Timestamps must increase (errors name the line); a named file that is missing is skipped
+    when the frames are read, like any damaged frame.
     """
     if not path.is_file():
         raise MgslamError("no such file", path)
@@ -59,8 +60,6 @@ def read_rgb_list(path: Path) -> tuple[list[Path], np.ndarray]:
         if previous is not None and stamp <= previous:
             raise MgslamError("timestamps are not strictly increasing", path, number)
         image = path.parent / parts[1]
-        if not image.is_file():
-            raise MgslamError(f"image {parts[1]!r} does not exist", path, number)
         previous = stamp
         paths.append(image)
         stamps.append(stamp)
@@ -91,7 +90,7 @@ class TumReader(ImageListReader):
         if not self.root.is_dir():
             raise MgslamError("no such folder", self.root)
         paths, stamps = read_rgb_list(self.root / "rgb.txt")
-        raw = self._camera(calib, *image_size(paths[0]))
+        raw = self._camera(calib, *first_image_size(paths))
         if gt is not None:
             truth = load_gt(gt)
         elif (self.root / "groundtruth.txt").is_file():
@@ -106,7 +105,7 @@ class TumReader(ImageListReader):
         local = self.root / "calibration.txt"
         if local.is_file():
             fx, fy, cx, cy, distortion = read_calib(local)
-            return Intrinsics(fx, fy, cx, cy, width, height, distortion)
+            return checked(Intrinsics(fx, fy, cx, cy, width, height, distortion), local)
         number = freiburg_number(self.root.resolve().name)
         if number is None:
             raise MgslamError(

@@ -56,10 +56,12 @@ def _cpu_flags() -> tuple[str, list[str]]:
 
 
 def _build_directory(cflags: list[str]) -> Path:
-    """One build folder per source, flags and environment (whose torch headers it compiles
+    """One build folder per source file (its content and its place: torch's loader rebuilds where
+    the path in build.ninja changes), flags and environment (whose torch headers it compiles
     against), so that two checkouts or virtual environments do not rebuild each other's."""
     root = os.environ.get("TORCH_EXTENSIONS_DIR") or Path.home() / ".cache" / "torch_extensions"
-    key = hashlib.sha1(SOURCE.read_bytes() + " ".join([*cflags, sys.prefix]).encode())
+    place = [str(SOURCE.resolve()), *cflags, sys.prefix]
+    key = hashlib.sha1(SOURCE.read_bytes() + " ".join(place).encode())
     return Path(root) / f"mgslam_composite_{key.hexdigest()[:12]}"
 
 
