@@ -1,14 +1,18 @@
-"""Robustness of mgslam: bad input to every command, tracking failures, crash safety, a long
-sequence and reproducibility. Runs every case and prints a table (case, outcome, figure); the exit
-status is 1 when a case fails.
+"""Robustness of mgslam: bad input to every command, tracking failures, crash safety, faults
+(interrupts, kills, concurrent writers and renderers, damaged frames), a long sequence and
+reproducibility. Runs every case and prints a table (case, outcome, figure); the exit status is 1
+when a case fails.
 
     nice -n 10 .venv/bin/python tools/robustness.py                 # everything but the long run
     nice -n 10 .venv/bin/python tools/robustness.py --only bad-input
+    nice -n 10 .venv/bin/python tools/robustness.py --only faults --repeat 5   # each fault case
+        # five times, start-up interrupts at 0.1 to 3 s; --builtin adds two concurrent runs of the
+        # built-in sequence into an empty cache (renders 400 frames: minutes)
     nice -n 10 .venv/bin/python tools/robustness.py --only long --long-seq DIR   # a TUM folder,
         # e.g. `mgslam synth DIR --frames 3000 --width 160 --height 120`
 
-The cases live in tests/reliability_cases.py (tests/test_reliability.py runs them one test
-each); this tool is the command line over them.
+The cases live in tests/reliability_cases.py and tests/fault_cases.py (tests/test_reliability.py
+and tests/test_faults.py run them one test each); this tool is the command line over them.
 """
 
 from __future__ import annotations
@@ -58,7 +62,42 @@ def format_table(results: list[Result]) -> str:
     return "\n".join(lines)
 
 
-GROUPS = ("bad-input", "tracking", "crash", "repro", "long")
+GROUPS = ("bad-input", "tracking", "crash", "faults", "repro", "long")
+STARTUP_DELAYS = (0.1, 0.3, 0.6, 1.0, 1.5, 2.0, 3.0)  # s: start-up interrupts of --only faults
+
+
+def fault_results(work: Path, repeat: int, builtin: bool) -> list[Result]:
+    """Every fault case ``repeat`` times (each in a fresh folder), start-up interrupts at
+    STARTUP_DELAYS; with ``builtin`` two concurrent runs of the built-in sequence."""
+    import signal
+
+    import fault_cases as fc
+
+    seq = fc.write_sequence(work / "faults-seq", frames=24, laps=3)
+    long_seq = fc.write_sequence(work / "faults-long", frames=40, laps=10)  # 780 frames
+    results: list[Result] = []
+    for k in range(repeat):
+        w = work / f"faults-{k}"
+        w.mkdir()
+        results += [
+            fc.check_interrupt_tracking(w, seq, signal.SIGINT),
+            fc.check_interrupt_tracking(w, seq, signal.SIGTERM),
+            fc.check_double_interrupt(w, seq),
+            fc.check_interrupt_refinement(w, seq),
+            fc.check_interrupt_while_writing(w, seq),
+            fc.check_kill_tracking(w, seq, frames=20),
+            fc.check_kill_overwrite(w, seq),
+            fc.check_second_writer(w, seq),
+            fc.check_concurrent_renders(w),
+            fc.check_damaged_frames(w),
+            fc.check_too_many_damaged(w),
+            fc.check_threads_before_workers(w),
+        ]
+        results += [fc.check_startup_interrupt(w, seq, d) for d in STARTUP_DELAYS]
+    results.append(fc.check_kill_after(work / "faults-kill-15s", long_seq, seconds=15.0))
+    if builtin:
+        results.append(fc.check_concurrent_builtin(work))
+    return results
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -68,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--long-seq", type=Path, help="TUM folder of the long sequence")
     parser.add_argument("--long-frames", type=int, default=0, help="frames of it (0: all)")
     parser.add_argument("--json", type=Path, help="also write the rows as JSON")
+    parser.add_argument("--repeat", type=int, default=1, help="runs of each fault case")
+    parser.add_argument(
+        "--builtin", action="store_true", help="faults: two runs of the built-in sequence"
+    )
     args = parser.parse_args(argv)
     groups = set(args.only or [g for g in GROUPS if g != "long" or args.long_seq])
     if args.work is not None and args.work.exists() and any(args.work.iterdir()):
@@ -94,6 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                 check_hard_kill(work, base),
                 check_atomic_write(work),
             ]
+        if "faults" in groups:
+            results += fault_results(work, max(args.repeat, 1), args.builtin)
         if "repro" in groups:
             results.append(check_reproducible(work, base))
         if "long" in groups:

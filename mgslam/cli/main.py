@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """The command: Ctrl-C and SIGTERM are handled from the start (``mgslam.interrupts``)."""
     with interrupts.handling() as stop:
-        command = "mgslam"
+        words = [w for w in (sys.argv[1:] if argv is None else argv) if not w.startswith("-")]
+        command = f"mgslam {words[0]}" if words and words[0] in SUBCOMMANDS else "mgslam"
         try:
             parser = build_parser()
             args = parser.parse_args(argv)
