@@ -168,10 +168,10 @@ def check_skipped(reader: SequenceReader, tracked: int, max_share: float, final:
 
 
 def select_frames(frames: Iterable[Frame], stride: int, max_frames: int) -> Iterator[Frame]:
-    """Every ``stride``-th frame by index, at most ``max_frames`` of them (0: all)."""
+    """Every ``stride``-th frame, at most ``max_frames`` of them (0: all)."""
     count = 0
     for position, frame in enumerate(frames):
-        if getattr(frame, "index", position) % max(stride, 1):
+        if position % max(stride, 1):
             continue
         if max_frames and count >= max_frames:
             return

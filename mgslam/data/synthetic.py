@@ -11,6 +11,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -30,7 +31,7 @@ from mgslam.data.synthetic_room import build_scene
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, SyntheticScene
 from mgslam.errors import MgslamError
 from mgslam.geometry import look_at
-from mgslam.locks import FileLock
+from mgslam.locks import FileLock, LockHeld
 from mgslam.trajectory import Trajectory, read_trajectory, write_tum
 
 __all__ = [
@@ -484,7 +485,11 @@ def cached_sequence(
     try:
         folder.parent.mkdir(parents=True, exist_ok=True)
         lock = FileLock(folder.parent / f".{folder.name}.lock")
-        lock.acquire(wait=True)
+        try:
+            lock.acquire(wait=False)
+        except LockHeld as held:
+            print(f"note: waiting for pid {held.owner}, which renders {folder}", file=sys.stderr)
+            lock.acquire(wait=True)
     except OSError as exc:
         raise MgslamError(f"cannot lock the cache: {exc.strerror or exc}", folder) from None
     try:
