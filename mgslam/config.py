@@ -27,20 +27,25 @@ from mgslam.errors import MgslamError
 
 
 def _config_dir() -> Traversable:
-    """Where the YAML files are: the ``configs/`` folder of the checkout this package is in,
-    else the ``mgslam.configs`` package data.
+    """Where the YAML files are: the ``mgslam.configs`` package data, else the checkout's folder.
 
-    The checkout's own folder comes first: a second checkout (a git worktree) on ``sys.path``
-    beside an editable install of another would else read the other's defaults. It also serves
-    an editable install made before pyproject.toml mapped ``configs/`` onto ``mgslam.configs``.
+    The fallback serves a source checkout on ``sys.path`` and an editable install made before
+    pyproject.toml mapped ``configs/`` onto ``mgslam.configs``: neither can import it. A checkout
+    (a git worktree, say) on ``sys.path`` beside an editable install of another checkout reads
+    its own folder, not the other's.
     """
     local = Path(__file__).resolve().parents[1] / "configs"
-    if (local / "default.yaml").is_file():
-        return local
     try:
-        return resources.files("mgslam.configs")
+        packaged = resources.files("mgslam.configs")
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parents[1] / "configs"
+        return local
+    if (
+        isinstance(packaged, Path)
+        and (local / "default.yaml").is_file()
+        and packaged.resolve() != local.resolve()
+    ):
+        return local
+    return packaged
 
 
 CONFIG_DIR = _config_dir()

@@ -91,8 +91,14 @@ def test_every_preset_is_reachable_through_config_dir() -> None:
     assert sorted(PRESETS) == sorted(Path(n).stem for n in YAML_NAMES)
     if importlib.util.find_spec("mgslam.configs") is not None:
         # an install that maps configs/ (a wheel, or an editable install made with this
-        # pyproject.toml) must read it through the package, not the checkout's folder
-        assert str(CONFIG_DIR) == str(resources.files("mgslam.configs"))
+        # pyproject.toml) must read it through the package, not the checkout's folder; a
+        # checkout on sys.path beside another checkout's editable install reads its own
+        packaged = Path(str(resources.files("mgslam.configs"))).resolve()
+        own = Path(__file__).resolve().parents[1] / "configs"
+        if packaged == own.resolve() or not (own / "default.yaml").is_file():
+            assert str(CONFIG_DIR) == str(resources.files("mgslam.configs"))
+        else:
+            assert Path(str(CONFIG_DIR)).resolve() == own.resolve()
     for name in YAML_NAMES:
         resource = CONFIG_DIR / name
         assert resource.is_file(), f"{name} not reachable at {CONFIG_DIR}"
