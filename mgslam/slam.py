@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import contextlib
-import resource
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +17,19 @@ from mgslam import interrupts
 from mgslam.atomic import write_json
 from mgslam.backend.snapshot import save_snapshot
 from mgslam.config import Config
-from mgslam.data.base import SequenceReader, check_skipped, select_frames, skipped_frames
+from mgslam.data.base import SequenceReader, check_skipped, select_frames
 from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.rotation_only import RotationOnlyTracker
 from mgslam.frontend.tracker import KeyframeListener, Tracker
 from mgslam.pipeline import Pipeline, build_pipeline, needs_torch
+from mgslam.run_summary import (  # noqa: F401 - peak_memory_mb: part of this module's API
+    Tracking,
+    input_record,
+    peak_memory_mb,
+    summary_figures,
+)
 from mgslam.runfolder import RunFolder
 from mgslam.trajectory import Trajectory, write_tum
 
@@ -40,12 +45,6 @@ class RunResult:
     trajectory: Trajectory
     keyframes: Trajectory
     summary: dict[str, Any]
-
-
-def peak_memory_mb() -> float:
-    """Peak resident memory of this process in MiB."""
-    usage = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return usage / 1024.0 if sys.platform != "darwin" else usage / 2**20
 
 
 def run_slam(
@@ -115,7 +114,7 @@ class _Job:
 
 
 def _finish(
-    job: _Job, run: _Tracking, stop: interrupts.Interrupts, progress: bool
+    job: _Job, run: Tracking, stop: interrupts.Interrupts, progress: bool
 ) -> tuple[dict[str, Any] | None, bool]:
     """The last optimization, loops and map refinement; the mapping figures, and True where a
     second interrupt cut them short (then only the tracked trajectory is written)."""
@@ -140,7 +139,7 @@ def _finish(
 
 
 def _write_outputs(
-    job: _Job, run: _Tracking, mapping: dict[str, Any] | None, out_dir: Path
+    job: _Job, run: Tracking, mapping: dict[str, Any] | None, out_dir: Path
 ) -> RunResult:
     """Trajectories, snapshot, evaluation, loop index and summary.json into ``out_dir``."""
     reader, config, parts = job.reader, job.config, job.parts
@@ -151,8 +150,8 @@ def _write_outputs(
     write_tum(out_dir / "trajectory.tum", trajectory)
     write_tum(out_dir / "keyframes.tum", keyframes)
     save_snapshot(out_dir / "graph.npz", tracker)
-    summary = _summary(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
-    summary["input"] = _input_record(reader, data, job.source)
+    summary = summary_figures(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
+    summary["input"] = input_record(reader, data, job.source)
     if mapping is not None:
         summary["mapping"] = mapping
     gt = reader.ground_truth()
@@ -169,7 +168,7 @@ def _write_outputs(
     return RunResult(out_dir, trajectory, keyframes, summary)
 
 
-def _write_tracked(job: _Job, run: _Tracking, out_dir: Path) -> RunResult:
+def _write_tracked(job: _Job, run: Tracking, out_dir: Path) -> RunResult:
     """The trajectories as tracking left them and summary.json (no snapshot, map or loops)."""
     assert run.tracked is not None
     trajectory, keyframes = run.tracked
@@ -182,14 +181,14 @@ def _write_tracked(job: _Job, run: _Tracking, out_dir: Path) -> RunResult:
 
 
 def _tracked_summary(
-    job: _Job, run: _Tracking, trajectory: Trajectory, keyframes: Trajectory
+    job: _Job, run: Tracking, trajectory: Trajectory, keyframes: Trajectory
 ) -> dict[str, Any]:
     """summary.json of the frames tracked so far (checkpoints and cut-short runs)."""
     elapsed = time.perf_counter() - run.started
-    summary = _summary(
+    summary = summary_figures(
         job.reader, job.config, job.parts, run, elapsed, len(trajectory), len(keyframes)
     )
-    summary["input"] = _input_record(job.reader, job.config["data"], job.source)
+    summary["input"] = input_record(job.reader, job.config["data"], job.source)
     summary["lost_segments"] = _segments(summary["lost_frames"])
     return summary
 
@@ -204,7 +203,7 @@ def _tracked_poses(
     return _finite_poses(tracker.trajectory())[0], _finite_poses(tracker.keyframe_trajectory())[0]
 
 
-def _checkpoint(job: _Job, run: _Tracking) -> None:
+def _checkpoint(job: _Job, run: Tracking) -> None:
     """Publish the frames tracked so far as a partial run (where the target holds no run)."""
     trajectory, keyframes = _tracked_poses(job.parts.tracker, run.rotations)
 
@@ -220,7 +219,7 @@ def _checkpoint(job: _Job, run: _Tracking) -> None:
 
 
 def _warn_about_tracking(
-    tracker: Tracker, run: _Tracking, summary: dict[str, Any], min_parallax: float
+    tracker: Tracker, run: Tracking, summary: dict[str, Any], min_parallax: float
 ) -> None:
     """One line each: tracking never initialized, frames before it posed by rotation, losses."""
     if not tracker.initialized:
@@ -274,32 +273,14 @@ def _loop_outputs(parts: Pipeline, out_dir: Path) -> dict[str, Any]:
     return {"loops": parts.closer.loops, "loop_detection": parts.closer.stats()}
 
 
-@dataclass
-class _Tracking:
-    """How the frame loop went: frames tracked, time spent reading, how it ended."""
-
-    started: float
-    rotations: RotationOnlyTracker  # the frames until tracking initializes
-    processed: int = 0
-    read_time: float = 0.0
-    first_frame_at: float | None = None  # Unix time the first frame was tracked (start-up)
-    interrupted: bool = False
-    failure: Exception | None = None
-    rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
-    last_checkpoint: float = 0.0  # perf_counter of the last checkpoint
-    tracked: tuple[Trajectory, Trajectory] | None = None  # the poses when tracking ended
-
-
 def _track_frames(
     job: _Job, frames: Prefetcher, expected: int, progress: bool, stop: interrupts.Interrupts
-) -> _Tracking:
+) -> Tracking:
     """Feed ``frames`` to the tracker until they end, an interrupt, or an error (kept, not
     raised); a checkpoint after the first frame, then every CHECKPOINT_FRAMES frames or
     CHECKPOINT_SECONDS, whichever comes first."""
     tracker = job.parts.tracker
-    run = _Tracking(
-        started=time.perf_counter(), rotations=RotationOnlyTracker(tracker.intrinsics.K)
-    )
+    run = Tracking(started=time.perf_counter(), rotations=RotationOnlyTracker(tracker.intrinsics.K))
     bar = tqdm(total=expected, unit="frame", desc="tracking", disable=not progress, file=sys.stderr)
     share = float(job.config["data"]["max_skipped"])
     try:
@@ -394,84 +375,6 @@ def _before_first_keyframe(
     if not len(at):
         return _no_poses()
     return rotations.anchored(first, trajectory.poses[at[0]])
-
-
-def _lost_frames(tracker: Tracker, rotations: RotationOnlyTracker) -> list[int]:
-    """Frames without a tracked pose: those the tracker lost; before any initialization every
-    frame, or (rotation-only poses) those whose rotation came from no homography."""
-    if tracker.initialized:
-        return tracker.stats.lost
-    if rotations.frames:
-        return list(rotations.unmatched)
-    return sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records})
-
-
-def _summary(
-    reader: SequenceReader,
-    config: Config,
-    parts: Pipeline,
-    run: _Tracking,
-    elapsed: float,
-    posed: int,
-    keyframes: int,
-) -> dict[str, Any]:
-    """The run's summary.json figures (input, mapping, ATE and loops are added after)."""
-    tracker, backend = parts.tracker, parts.backend
-    timings = dict(tracker.stats.timings)
-    timings["read"] = run.read_time
-    updates = [s.seconds for s in backend.history]
-    return {
-        "sequence": reader.name,
-        "dataset": reader.kind,
-        "backend": config["backend"]["kind"],
-        "flow": config["flow"]["kind"],
-        "frames": run.processed,
-        "initialized": tracker.initialized,
-        "rotation_only": not tracker.initialized and posed > 0,
-        "rotation_only_frames": run.rotation_only,
-        "frames_with_pose": posed,
-        "keyframes": keyframes,
-        "window_frames": {"optimization": tracker.window, "patch_lifetime": tracker.lifetime},
-        "lost_frames": _lost_frames(tracker, run.rotations),
-        "segments": tracker.stats.segments,
-        "segment_depths": tracker.stats.segment_depths,
-        "relocated_frames": tracker.stats.relocated,
-        "joins": tracker.stats.joins,
-        "interrupted": run.interrupted,
-        "skipped_frames": skipped_frames(reader),
-        "variables": backend.num_variables(),
-        "factors": backend.num_factors(),
-        "edges": int(sum(len(e.patches) for e in tracker.graph.edges.values())),
-        "solver_recoveries": backend.recoveries,
-        "loops": [],
-        "time_s": elapsed,
-        "first_frame_at": run.first_frame_at,
-        "fps": run.processed / elapsed if elapsed > 0 else 0.0,
-        "time_per_stage_s": timings,
-        "backend_update_ms": {
-            "median": float(np.median(updates) * 1e3) if updates else 0.0,
-            "max": float(np.max(updates) * 1e3) if updates else 0.0,
-            "count": len(updates),
-        },
-        "peak_memory_mb": peak_memory_mb(),
-        "config": config.to_dict(),
-    }
-
-
-def _input_record(
-    reader: SequenceReader, data: Any, source: dict[str, Any] | None
-) -> dict[str, Any]:
-    """What ``mgslam render`` and ``eval-map`` need to open the frames again."""
-    return {
-        "path": str(Path(reader.root).resolve()),
-        "kind": reader.kind,
-        "width": reader.intrinsics.width,
-        "height": reader.intrinsics.height,
-        "stride": data["stride"],
-        "max_frames": data["max_frames"],
-        "intrinsics": reader.intrinsics.vector.tolist(),
-        **(source or {}),
-    }
 
 
 def _pin_threads_and_seed(config: Config, threads: int, seed: int) -> None:

@@ -445,7 +445,7 @@ time.sleep(600)
 _RENDER = f"""
 import sys
 sys.path.insert(0, {str(ROOT)!r})
-from mgslam.data.synthetic import cached_sequence
+from mgslam.data.synthetic_cache import cached_sequence
 print(cached_sequence(sys.argv[1], "loop", 16, 15.0, 0, 64, 48, progress=False))
 """
 
@@ -453,7 +453,7 @@ print(cached_sequence(sys.argv[1], "loop", 16, 15.0, 0, 64, 48, progress=False))
 def check_concurrent_renders(work: Path) -> Result:
     """Two processes render the same sequence into one (private) cache at once: both get the
     whole sequence; no temporary folder or lock is left."""
-    from mgslam.data.synthetic import sequence_complete
+    from mgslam.data.synthetic_cache import sequence_complete
 
     folder = work / "cache" / "synthetic" / "tiny"
     children = [

@@ -18,7 +18,8 @@ from mgslam.bench.benchmark import (
     run_trials,
 )
 from mgslam.bench.summary import format_table, summarize
-from mgslam.data.synthetic import camera_path, render_sequence, sequence_complete
+from mgslam.data.synthetic import camera_path, render_sequence
+from mgslam.data.synthetic_cache import sequence_complete
 from mgslam.errors import MgslamError
 from mgslam.trajectory import write_tum
 

@@ -38,7 +38,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("mgslam.mapping",),
     ("mgslam.loop",),
     ("mgslam.pipeline",),  # parts built from config sections
-    ("mgslam.slam",),
+    ("mgslam.slam", "mgslam.run_summary"),
     ("mgslam.inspect",),  # run folders: factor graph, views
     ("mgslam.export",),
     ("mgslam.bench",),  # benchmark harness and peers

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mgslam.camera import Intrinsics
-from mgslam.data.synthetic import default_sequence
+from mgslam.data.synthetic_cache import default_sequence
 from mgslam.errors import MgslamError
 from mgslam.factors.reprojection import PairEdges, pair_quadratics
 from mgslam.frontend.flow import LKFlow, make_flow

@@ -19,14 +19,12 @@ from mgslam.data.synthetic import (
     FURNITURE_CLEARANCE,
     WALL_MARGIN,
     build_scene,
-    cached_sequence,
     camera_path,
-    default_sequence_dir,
     render_sequence,
     render_view,
-    sequence_complete,
     synthetic_intrinsics,
 )
+from mgslam.data.synthetic_cache import cached_sequence, default_sequence_dir, sequence_complete
 from mgslam.data.synthetic_render import camera_rays
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN
 from mgslam.errors import MgslamError

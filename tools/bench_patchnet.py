@@ -62,7 +62,8 @@ HELDOUT = (("loop", 40), ("line", 41))  # held-out synthetic sequences: rooms 40
 
 def heldout_sequences(folder: Path, frames: int = 150) -> list[Path]:
     """The held-out synthetic sequences under ``folder`` (rendered on first use)."""
-    from mgslam.data.synthetic import render_sequence, sequence_complete
+    from mgslam.data.synthetic import render_sequence
+    from mgslam.data.synthetic_cache import sequence_complete
 
     out = []
     for path, seed in HELDOUT:

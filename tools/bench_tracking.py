@@ -14,7 +14,7 @@ from pathlib import Path
 
 from mgslam.config import load_config
 from mgslam.data.detect import detect_kind, open_sequence, preset_for
-from mgslam.data.synthetic import default_sequence
+from mgslam.data.synthetic_cache import default_sequence
 from mgslam.errors import MgslamError
 from mgslam.slam import run_slam
 

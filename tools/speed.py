@@ -17,7 +17,7 @@ from pathlib import Path
 
 from mgslam.bench.record import write_table_record
 from mgslam.bench.speed import interleaved, summarize
-from mgslam.data.synthetic import default_sequence
+from mgslam.data.synthetic_cache import default_sequence
 from mgslam.errors import MgslamError
 
 ROOT = Path(__file__).resolve().parents[1]

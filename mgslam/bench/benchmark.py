@@ -126,7 +126,7 @@ def prepare_sequences(
 
     With ``max_frames`` only the first that many frames of each are rendered.
     """
-    from mgslam.data.synthetic import cached_sequence
+    from mgslam.data.synthetic_cache import cached_sequence
 
     cache = Path(cache).expanduser()
     folders: dict[str, Path] = {}

@@ -58,24 +58,31 @@ def main(argv: Sequence[str] | None = None) -> int:
             _note_partial_runs(args)
             status = args.func(args)
         except KeyboardInterrupt:
-            return _interrupted(command, stop)
+            return _interrupted(command, stop, argv is None)
         except (MgslamError, OSError) as exc:  # OSError: a file the library did not name
             if stop.requested:
-                return _interrupted(command, stop)
+                return _interrupted(command, stop, argv is None)
             print(f"{command}: error: {exc}", file=sys.stderr)
             return 2
         except Exception:
             # an interrupt inside an import or a C extension can surface as another error
             # (open3d: ImportError "initialization failed")
             if stop.requested:
-                return _interrupted(command, stop)
+                return _interrupted(command, stop, argv is None)
             raise
     return int(status or 0)
 
 
-def _interrupted(command: str, stop: interrupts.Interrupts) -> int:
-    """One line; exit status 128 + the signal (130 for Ctrl-C)."""
+def _interrupted(command: str, stop: interrupts.Interrupts, program: bool) -> int:
+    """One line; exit status 128 + the signal (130 for Ctrl-C). As the program (not called
+    in-process), it ends at once: a C++ library whose start-up the interrupt cut short can
+    abort the interpreter's shutdown ("terminate called without an active exception"); every
+    output is written and synced by then."""
     print(f"{command}: interrupted", file=sys.stderr)
+    if program:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(stop.exit_status)
     return stop.exit_status
 
 

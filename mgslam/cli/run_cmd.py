@@ -142,7 +142,7 @@ def prepare_out_dir(out: Path, overwrite: bool) -> Path:
 def main(args: argparse.Namespace) -> int:
     from mgslam.config import load_config
     from mgslam.data.detect import detect_kind, open_sequence, preset_for
-    from mgslam.data.synthetic import default_sequence
+    from mgslam.data.synthetic_cache import default_sequence
     from mgslam.device import resolve_device
     from mgslam.slam import run_slam
 

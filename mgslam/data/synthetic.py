@@ -2,16 +2,15 @@
 
 A sequence folder holds ``rgb/<stamp>.png``, ``depth/<stamp>.png`` (uint16, metres * 5000, 0
 where nothing was hit), ``rgb.txt``, ``depth.txt``, ``groundtruth.txt`` (camera-to-world, TUM
-format), ``calibration.txt`` (``fx fy cx cy``) and ``synthetic.json`` (the parameters).
+format), ``calibration.txt`` (``fx fy cx cy``) and ``synthetic.json`` (the parameters). The
+cache of rendered sequences, the built-in one among them, is ``mgslam.data.synthetic_cache``.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
-import sys
 import tempfile
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -31,20 +30,15 @@ from mgslam.data.synthetic_room import build_scene
 from mgslam.data.synthetic_scene import ROOM_MAX, ROOM_MIN, SyntheticScene
 from mgslam.errors import MgslamError
 from mgslam.geometry import look_at
-from mgslam.locks import FileLock, LockHeld
 from mgslam.trajectory import Trajectory, read_trajectory, write_tum
 
 __all__ = [
     "DEPTH_SCALE",
     "SyntheticScene",
     "build_scene",
-    "cached_sequence",
     "camera_path",
-    "default_sequence",
-    "default_sequence_dir",
     "render_sequence",
     "render_view",
-    "sequence_complete",
     "synthetic_intrinsics",
 ]
 
@@ -54,7 +48,7 @@ WALL_MARGIN = 0.5  # metres a camera keeps from walls, floor and ceiling
 FURNITURE_CLEARANCE = 0.35  # metres a camera keeps from any furniture's bounding box
 DEFAULT_NAME = "loop-400-15hz-s0"
 _LOOP_AXES = (2.4, 1.7)  # ellipse semi-axes (m): about 13 m around
-_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt", "calibration.txt", "synthetic.json")
+SEQUENCE_FILES = ("rgb.txt", "depth.txt", "groundtruth.txt", "calibration.txt", "synthetic.json")
 
 
 def synthetic_intrinsics(width: int = 640, height: int = 480) -> Intrinsics:
@@ -355,17 +349,7 @@ def render_sequence(
     info.update({"exposure": float(exposure)} if exposure > 0 else {})
     if placement:
         info["placement"] = placement
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-        # a folder of this process's own: another rendering the same sequence keeps its own
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a dataset gets the usual modes
-        (tmp / "rgb").mkdir()
-        (tmp / "depth").mkdir()
-    except OSError as exc:
-        raise MgslamError(f"cannot create the output folder: {exc.strerror or exc}", out) from None
+    tmp = _private_folder(target, out)
     try:
         stamps = [f"{t:.6f}" for t in traj.timestamps]
         _render_frames(scene, traj, intrinsics, stamps, tmp, progress, target.name, exposure)
@@ -377,6 +361,22 @@ def render_sequence(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _private_folder(target: Path, out: Path) -> Path:
+    """A new folder beside ``target`` (``.<name>.*.tmp``, with rgb/ and depth/) of this process's
+    own: another process rendering the same sequence at once keeps its own."""
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a dataset gets the usual modes
+        (tmp / "rgb").mkdir()
+        (tmp / "depth").mkdir()
+    except OSError as exc:
+        raise MgslamError(f"cannot create the output folder: {exc.strerror or exc}", out) from None
+    return tmp
 
 
 def _render_frames(
@@ -427,93 +427,5 @@ def _write_text_files(
     write_json(folder / "synthetic.json", info)
     umask = os.umask(0)
     os.umask(umask)
-    for name in _FILES:  # atomic writes make private files; these are an ordinary dataset
+    for name in SEQUENCE_FILES:  # atomic writes make private files; these are an ordinary dataset
         os.chmod(folder / name, 0o666 & ~umask)
-
-
-# ----------------------------------------------------------------------------- the cache
-
-
-def sequence_complete(folder: str | Path, expected: dict[str, Any] | None = None) -> bool:
-    """Whether ``folder`` holds a whole synthetic sequence (whose parameters match ``expected``)."""
-    folder = Path(folder)
-    if not all((folder / name).is_file() for name in _FILES):
-        return False
-    try:
-        info = json.loads((folder / "synthetic.json").read_text())
-    except (OSError, ValueError):
-        return False
-    if not isinstance(info, dict) or info.get("version") != GENERATOR_VERSION:
-        return False
-    if any(info.get(key) != value for key, value in (expected or {}).items()):
-        return False
-    for listing in ("rgb.txt", "depth.txt"):
-        try:
-            lines = (folder / listing).read_text().splitlines()
-        except OSError:
-            return False
-        names = [line.split()[1] for line in lines if line.strip() and not line.startswith("#")]
-        if len(names) != info.get("frames"):
-            return False
-        for name in names:
-            file = folder / name
-            if not file.is_file() or file.stat().st_size == 0:
-                return False
-    return True
-
-
-def cached_sequence(
-    folder: str | Path,
-    path: str = "loop",
-    frames: int = 400,
-    rate: float = 15.0,
-    seed: int = 0,
-    width: int = 640,
-    height: int = 480,
-    progress: bool = True,
-) -> Path:
-    """``folder`` if it already holds this sequence complete, else render it there.
-
-    Rendering holds ``.<name>.lock`` beside the folder (``mgslam.locks``): a second process
-    asking for the same sequence meanwhile waits, then uses the finished one.
-    """
-    folder = Path(folder)
-    expected = {"path": path, "frames_requested": frames, "rate": float(rate), "seed": seed}
-    expected |= {"width": width, "height": height}
-    if sequence_complete(folder, expected):
-        return folder
-    try:
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        lock = FileLock(folder.parent / f".{folder.name}.lock")
-        try:
-            lock.acquire(wait=False)
-        except LockHeld as held:
-            print(f"note: waiting for pid {held.owner}, which renders {folder}", file=sys.stderr)
-            lock.acquire(wait=True)
-    except OSError as exc:
-        raise MgslamError(f"cannot lock the cache: {exc.strerror or exc}", folder) from None
-    try:
-        if sequence_complete(folder, expected):  # another process rendered it meanwhile
-            return folder
-        return render_sequence(
-            folder, path, frames, rate, seed, width, height, progress, overwrite=True
-        )
-    finally:
-        lock.release()
-
-
-def default_sequence_dir(cache_dir: str | Path | None = None) -> Path:
-    """Where the built-in sequence lives: ``<cache>/synthetic/loop-400-15hz-s0``.
-
-    ``<cache>`` is ``cache_dir``, else $MGSLAM_CACHE, else ``~/.cache/mgslam``.
-    """
-    if cache_dir is None:
-        env = os.environ.get("MGSLAM_CACHE", "").strip()
-        cache_dir = Path(env).expanduser() if env else Path.home() / ".cache" / "mgslam"
-    return Path(cache_dir) / "synthetic" / DEFAULT_NAME
-
-
-def default_sequence(cache_dir: str | Path | None = None) -> Path:
-    """The built-in sequence of ``mgslam run`` without a PATH: the loop, 400 frames at 15 Hz,
-    seed 0, 640x480; rendered once into the cache (again if the cached copy is incomplete)."""
-    return cached_sequence(default_sequence_dir(cache_dir), "loop", 400, 15.0, 0, 640, 480)

@@ -136,8 +136,7 @@ class Mapper:
         self._error: BaseException | None = None
         self._submitted: list[int] = []  # keyframes handed over (touched by the caller only)
         self._thread: threading.Thread | None = None
-        # set on an interrupt: training stops after its current step, the map as it stands
-        self.halt = threading.Event()
+        self.halt = threading.Event()  # set on an interrupt: training stops, the map as it is
         if threaded:
             self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
             self._thread.start()
@@ -417,10 +416,8 @@ class Mapper:
         start = time.perf_counter()
         last = start
         done = 0
-        while len(self.map) and (steps is None or done < steps):
+        while len(self.map) and (steps is None or done < steps) and not self.halt.is_set():
             if seconds is not None and time.perf_counter() - start >= seconds:
-                break
-            if self.halt.is_set():
                 break
             if not order:
                 order = list(self.rng.permutation(len(views)))
