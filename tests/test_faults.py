@@ -82,3 +82,36 @@ def test_folder_state_tells_mixed_from_whole(tmp_path: Path) -> None:
     (out / "trajectory.tum").write_text("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n")
     assert fc.folder_state(out)[0] == "partial"
     assert fc.no_traceback("mgslam run: error: x") and not fc.no_traceback("Traceback (most")
+
+
+def test_run_folder_moves_in_whole_without_an_atomic_exchange(tmp_path: Path, monkeypatch) -> None:
+    """Where the system cannot swap two folders, two renames still replace the old run."""
+    from mgslam import runfolder
+
+    target = tmp_path / "run"
+    target.mkdir()
+    (target / "summary.json").write_text('{"frames": 1}\n')
+    monkeypatch.setattr(runfolder, "exchange", lambda a, b: False)
+    with runfolder.RunFolder(target, overwrite=True) as folder:
+        assert folder.staging is not None and folder.holds_complete_run()
+        assert not folder.checkpoint(lambda f: (f / "summary.json").write_text("{}\n"))
+        (folder.staging / "summary.json").write_text('{"frames": 2}\n')
+        folder.publish()
+    assert (target / "summary.json").read_text() == '{"frames": 2}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+def test_truncated_images_and_principal_points_are_refused() -> None:
+    from mgslam.camera import Intrinsics, checked
+    from mgslam.data.base import truncation
+    from mgslam.errors import MgslamError
+
+    jpeg = b"\xff\xd8\xff\xe0" + b"\x00" * 64
+    assert "truncated JPEG" in truncation(jpeg)
+    assert truncation(jpeg + b"\xff\xd9") is None and truncation(jpeg + b"\xff\xd9\x00\x00") is None
+    png = b"\x89PNG\r\n\x1a\n" + b"\x00" * 64
+    assert "truncated PNG" in truncation(png)
+    assert truncation(png + b"IEND\xaeB`\x82") is None and truncation(b"BM....") is None
+    assert checked(Intrinsics(50, 50, 31.5, 23.5, 64, 48))
+    with pytest.raises(MgslamError, match="calib.txt: principal point .* outside the 64x48"):
+        checked(Intrinsics(50, 50, 31.5, 48.0, 64, 48), "calib.txt")
