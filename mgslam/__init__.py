@@ -6,9 +6,13 @@ import importlib.util
 import sys
 from pathlib import Path
 
+from mgslam.interrupts import defer_early
 from mgslam.simd import pin_avx2
 
 __version__ = "0.1.0"
+
+# the mgslam command: Ctrl-C while its libraries load is kept for main() (one line, exit 130)
+defer_early()
 
 # before numpy, OpenBLAS and OpenCV load: the same kernels on every x86-64 CPU (mgslam/simd.py)
 pin_avx2()

@@ -17,6 +17,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -48,11 +49,16 @@ class Interrupts:
         return 128 + int(self.signum or signal.SIGINT)
 
     def install(self) -> bool:
-        """Take over SIGINT and SIGTERM; False where not on the main thread."""
+        """Take over SIGINT and SIGTERM (and the signals ``defer_early`` kept); False where
+        not on the main thread."""
         if threading.current_thread() is not threading.main_thread():
             return False
         for sig in SIGNALS:
             self._previous[sig] = signal.signal(sig, self._handle)
+        if _early:
+            self.count += len(_early)
+            self.signum = _early[-1]
+            _early.clear()
         return True
 
     def restore(self) -> None:
@@ -90,6 +96,30 @@ class Interrupts:
 
 
 _current: Interrupts | None = None
+_early: list[int] = []  # signals received before the command installed its handler
+
+
+PROGRAM_MODULES = ("mgslam", "mgslam.cli.main")  # python -m NAME runs the mgslam command
+
+
+def is_program(argv: list[str] | None = None) -> bool:
+    """Whether this process is the ``mgslam`` command (its script, or ``python -m`` of one of
+    PROGRAM_MODULES), from the interpreter's own command line."""
+    argv = list(getattr(sys, "orig_argv", sys.argv)) if argv is None else argv
+    if "-m" in argv[1:]:
+        at = argv.index("-m", 1)
+        return at + 1 < len(argv) and argv[at + 1] in PROGRAM_MODULES
+    return len(argv) > 1 and Path(argv[1]).name == "mgslam"
+
+
+def defer_early() -> None:
+    """In the ``mgslam`` program only (a library caller keeps its own handlers): keep SIGINT and
+    SIGTERM that come while the libraries load, for ``Interrupts.install`` (the command then
+    ends with one line, not a traceback)."""
+    if not is_program() or threading.current_thread() is not threading.main_thread():
+        return
+    for sig in SIGNALS:
+        signal.signal(sig, lambda signum, frame: _early.append(signum))
 
 
 def current() -> Interrupts | None:

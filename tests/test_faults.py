@@ -115,3 +115,13 @@ def test_truncated_images_and_principal_points_are_refused() -> None:
     assert checked(Intrinsics(50, 50, 31.5, 23.5, 64, 48))
     with pytest.raises(MgslamError, match="calib.txt: principal point .* outside the 64x48"):
         checked(Intrinsics(50, 50, 31.5, 48.0, 64, 48), "calib.txt")
+
+
+def test_only_the_mgslam_program_defers_early_interrupts() -> None:
+    from mgslam.interrupts import is_program
+
+    assert is_program(["/venv/bin/python", "/venv/bin/mgslam", "run"])
+    assert is_program(["python", "-m", "mgslam", "run"])
+    assert is_program(["python", "-X", "importtime", "-m", "mgslam.cli.main", "run"])
+    assert not is_program(["python", "-m", "pytest", "-q"])
+    assert not is_program(["python", "tools/robustness.py"]) and not is_program(["python", "-c"])

@@ -52,6 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         words = [w for w in (sys.argv[1:] if argv is None else argv) if not w.startswith("-")]
         command = f"mgslam {words[0]}" if words and words[0] in SUBCOMMANDS else "mgslam"
         try:
+            if stop.requested:  # while the libraries loaded (mgslam.interrupts.defer_early)
+                raise KeyboardInterrupt
             parser = build_parser()
             args = parser.parse_args(argv)
             command = f"mgslam {args.command}"
