@@ -38,6 +38,7 @@ class Tracking:
     rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
     last_checkpoint: float = 0.0  # perf_counter of the last checkpoint
     tracked: tuple[Trajectory, Trajectory] | None = None  # the poses when tracking ended
+    elapsed: float | None = None  # s from the first frame to the end of tracking
 
 
 def lost_frames(tracker: Tracker, rotations: RotationOnlyTracker) -> list[int]:

@@ -122,6 +122,7 @@ def _finish(
     try:
         with stop.during("finishing"):
             _finish_tracking(parts, run.failure is not None or run.interrupted)
+            run.elapsed = time.perf_counter() - run.started  # time_s and fps: without the map
             if parts.mapper is None:
                 return None, False
             from mgslam.mapping.mapper import finish_map
@@ -144,14 +145,11 @@ def _write_outputs(
     """Trajectories, snapshot, evaluation, loop index and summary.json into ``out_dir``."""
     reader, config, parts = job.reader, job.config, job.parts
     tracker = parts.tracker
-    data = config["data"]
-    elapsed = time.perf_counter() - run.started
     trajectory, keyframes, run.rotation_only = _final_trajectories(tracker, run.rotations)
     write_tum(out_dir / "trajectory.tum", trajectory)
     write_tum(out_dir / "keyframes.tum", keyframes)
     save_snapshot(out_dir / "graph.npz", tracker)
-    summary = summary_figures(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
-    summary["input"] = input_record(reader, data, job.source)
+    summary = _tracked_summary(job, run, trajectory, keyframes)
     if mapping is not None:
         summary["mapping"] = mapping
     gt = reader.ground_truth()
@@ -159,7 +157,6 @@ def _write_outputs(
         summary["ate"] = _evaluate(gt, trajectory, out_dir)
     if parts.closer is not None:
         summary.update(_loop_outputs(parts, out_dir))
-    summary["lost_segments"] = _segments(summary["lost_frames"])
     if run.failure is None:
         _warn_about_tracking(tracker, run, summary, config["frontend"]["init_min_parallax"])
     else:
@@ -183,8 +180,9 @@ def _write_tracked(job: _Job, run: Tracking, out_dir: Path) -> RunResult:
 def _tracked_summary(
     job: _Job, run: Tracking, trajectory: Trajectory, keyframes: Trajectory
 ) -> dict[str, Any]:
-    """summary.json of the frames tracked so far (checkpoints and cut-short runs)."""
-    elapsed = time.perf_counter() - run.started
+    """summary.json's figures of the frames tracked so far (input, tracking, backend); the
+    outputs add mapping, ATE and loops."""
+    elapsed = run.elapsed if run.elapsed is not None else time.perf_counter() - run.started
     summary = summary_figures(
         job.reader, job.config, job.parts, run, elapsed, len(trajectory), len(keyframes)
     )
