@@ -97,7 +97,7 @@ def run_slam(
     result.out_dir = folder.target
     if run.failure is not None:
         raise run.failure
-    if run.interrupted:
+    if run.interrupted or stop.requested:  # (a signal while writing: nothing was cut)
         raise KeyboardInterrupt
     return result
 

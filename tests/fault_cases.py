@@ -277,6 +277,33 @@ def check_interrupt_while_writing(work: Path, seq: Path) -> Result:
     return _result("faults: kill while writing (--overwrite)", checks, f"{len(after)} files kept")
 
 
+def check_signal_while_writing(work: Path, seq: Path) -> Result:
+    """Ctrl-C while the outputs are written (the signal sent from the snapshot writer): the
+    outputs are written whole, then the command ends with exit 130."""
+    import mgslam.slam as slam
+
+    out = work / "signal-while-writing"
+    original = slam.save_snapshot
+
+    def interrupted(*args: Any, **kwargs: Any) -> None:
+        os.kill(os.getpid(), signal.SIGINT)  # handled at once, on this (the main) thread
+        original(*args, **kwargs)
+
+    slam.save_snapshot = interrupted
+    try:
+        call = call_cli(_run_args(seq, out, "--max-frames", "12"))
+    finally:
+        slam.save_snapshot = original
+    state, summary = folder_state(out)
+    checks = {
+        "exit 130": call.code == 130,
+        "whole run": state in ("complete", "interrupted") and summary.get("frames") == 12,
+        "no leftovers": not leftovers(out),
+        "no traceback": call.crash is None and no_traceback(call.err),
+    }
+    return _result("faults: Ctrl-C while writing", checks, f"{state}, {summary.get('frames')}")
+
+
 class _Killed(BaseException):
     """Stands in for a kill: nothing in mgslam catches it."""
 

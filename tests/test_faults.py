@@ -34,6 +34,10 @@ def test_interrupt_in_the_refinement_keeps_the_map_as_it_stands(seq, tmp_path: P
     _passes(fc.check_interrupt_refinement(tmp_path, seq))
 
 
+def test_interrupt_while_writing_writes_the_outputs_whole(seq, tmp_path: Path) -> None:
+    _passes(fc.check_signal_while_writing(tmp_path, seq))
+
+
 def test_kill_while_writing_keeps_the_previous_run(seq, tmp_path: Path) -> None:
     _passes(fc.check_interrupt_while_writing(tmp_path, seq))
 

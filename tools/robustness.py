@@ -84,6 +84,7 @@ def fault_results(work: Path, repeat: int, builtin: bool) -> list[Result]:
             fc.check_interrupt_tracking(w, seq, signal.SIGTERM),
             fc.check_double_interrupt(w, seq),
             fc.check_interrupt_refinement(w, seq),
+            fc.check_signal_while_writing(w, seq),
             fc.check_interrupt_while_writing(w, seq),
             fc.check_kill_tracking(w, seq, frames=20),
             fc.check_kill_overwrite(w, seq),
