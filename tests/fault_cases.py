@@ -14,6 +14,7 @@ after the first tracked frame.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -21,7 +22,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -178,24 +179,41 @@ def check_interrupt_tracking(work: Path, seq: Path, sig: int = signal.SIGINT) ->
     return _result(f"faults: {name} while tracking", checks, f"{state}, {frames} frames")
 
 
+@contextlib.contextmanager
+def calling_first(owner: Any, name: str, first: Callable[[], None]) -> Iterator[None]:
+    """Within the block ``owner.name`` calls ``first()`` before itself (a signal sent from
+    there is handled at once, on the main thread; an exception from it stands in for a kill)."""
+    original = getattr(owner, name)
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        first()
+        return original(*args, **kwargs)
+
+    setattr(owner, name, wrapper)
+    try:
+        yield
+    finally:
+        setattr(owner, name, original)
+
+
+def interrupt(times: int = 1) -> Callable[[], None]:
+    """Send SIGINT to this process ``times`` times."""
+
+    def send() -> None:
+        for _ in range(times):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    return send
+
+
 def check_double_interrupt(work: Path, seq: Path) -> Result:
     """Ctrl-C while the run finishes (last optimization, loops, refinement), then again: the
     trajectories of what was tracked and summary.json, still whole."""
     import mgslam.slam as slam
 
     out = work / "double-interrupt"
-    original = slam._finish_tracking
-
-    def finish(*args: Any) -> None:
-        os.kill(os.getpid(), signal.SIGINT)  # each handled at once, on this (the main) thread
-        os.kill(os.getpid(), signal.SIGINT)
-        original(*args)
-
-    slam._finish_tracking = finish
-    try:
+    with calling_first(slam, "_finish_tracking", interrupt(2)):
         call = call_cli(_run_args(seq, out, "--max-frames", "20"))
-    finally:
-        slam._finish_tracking = original
     state, summary = folder_state(out)
     checks = {
         "exit 130": call.code == 130,
@@ -211,27 +229,19 @@ def check_interrupt_refinement(work: Path, seq: Path) -> Result:
     from mgslam.mapping import mapper
 
     out = work / "interrupt-refinement"
-    original = mapper.Mapper.refine
     refining = threading.Event()
-
-    def refine(self: Any, *args: Any, **kwargs: Any) -> None:
-        refining.set()
-        return original(self, *args, **kwargs)
 
     def ready() -> bool:  # a second into the refinement
         return refining.wait(0) and time.sleep(1.0) is None
 
-    mapper.Mapper.refine = refine  # type: ignore[method-assign]
     watcher = signal_when(ready, signal.SIGINT, timeout=300)
-    try:
-        argv = ["run", str(seq), "--out", str(out), "--quiet", "--no-loop", "--max-frames", "6"]
-        argv += ["--set", "mapping.iterations=1", "--set", "mapping.final_seconds=600"]
-        argv += ["--set", "mapping.mode=paper"]
-        started = time.perf_counter()
+    argv = ["run", str(seq), "--out", str(out), "--quiet", "--no-loop", "--max-frames", "6"]
+    argv += ["--set", "mapping.iterations=1", "--set", "mapping.final_seconds=600"]
+    argv += ["--set", "mapping.mode=paper"]
+    started = time.perf_counter()
+    with calling_first(mapper.Mapper, "refine", refining.set):
         call = call_cli(argv)
-        seconds = time.perf_counter() - started
-    finally:
-        mapper.Mapper.refine = original  # type: ignore[method-assign]
+    seconds = time.perf_counter() - started
     watcher.join()
     state, summary = folder_state(out)
     checks = {
@@ -254,19 +264,16 @@ def check_interrupt_while_writing(work: Path, seq: Path) -> Result:
     out = work / "kill-while-writing"
     first = call_cli(_run_args(seq, out, "--max-frames", "12"))
     before = {p.name: p.read_bytes() for p in out.iterdir()}
-    original = slam.save_snapshot
 
-    def killed(*args: Any, **kwargs: Any) -> None:
+    def killed() -> None:
         raise _Killed
 
-    slam.save_snapshot = killed
     try:
-        call_cli(_run_args(seq, out, "--max-frames", "20", "--overwrite"))
+        with calling_first(slam, "save_snapshot", killed):
+            call_cli(_run_args(seq, out, "--max-frames", "20", "--overwrite"))
         raised = False
     except _Killed:
         raised = True
-    finally:
-        slam.save_snapshot = original
     after = {p.name: p.read_bytes() for p in out.iterdir()}
     checks = {
         "first run": first.code == 0,
@@ -283,17 +290,8 @@ def check_signal_while_writing(work: Path, seq: Path) -> Result:
     import mgslam.slam as slam
 
     out = work / "signal-while-writing"
-    original = slam.save_snapshot
-
-    def interrupted(*args: Any, **kwargs: Any) -> None:
-        os.kill(os.getpid(), signal.SIGINT)  # handled at once, on this (the main) thread
-        original(*args, **kwargs)
-
-    slam.save_snapshot = interrupted
-    try:
+    with calling_first(slam, "save_snapshot", interrupt()):
         call = call_cli(_run_args(seq, out, "--max-frames", "12"))
-    finally:
-        slam.save_snapshot = original
     state, summary = folder_state(out)
     checks = {
         "exit 130": call.code == 130,
