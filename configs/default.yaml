@@ -7,6 +7,8 @@ data:
   height: 480           # px
   stride: 1             # use every k-th frame
   max_frames: 0         # frames to track at most (0: all)
+  max_skipped: 0.5      # the run ends (one line) once more than this share of frames could
+                        # not be read whole (each is skipped and listed in summary.json)
 
 frontend:
   patches_per_frame: 96     # patches sampled in each new frame

@@ -30,12 +30,22 @@ def _config_dir() -> Traversable:
     """Where the YAML files are: the ``mgslam.configs`` package data, else the checkout's folder.
 
     The fallback serves a source checkout on ``sys.path`` and an editable install made before
-    pyproject.toml mapped ``configs/`` onto ``mgslam.configs``: neither can import it.
+    pyproject.toml mapped ``configs/`` onto ``mgslam.configs``: neither can import it. A checkout
+    (a git worktree, say) on ``sys.path`` beside an editable install of another checkout reads
+    its own folder, not the other's.
     """
+    local = Path(__file__).resolve().parents[1] / "configs"
     try:
-        return resources.files("mgslam.configs")
+        packaged = resources.files("mgslam.configs")
     except ModuleNotFoundError:
-        return Path(__file__).resolve().parents[1] / "configs"
+        return local
+    if (
+        isinstance(packaged, Path)
+        and (local / "default.yaml").is_file()
+        and packaged.resolve() != local.resolve()
+    ):
+        return local
+    return packaged
 
 
 CONFIG_DIR = _config_dir()
@@ -81,6 +91,7 @@ class DataConfig:
     height: int = _f(lo=16)
     stride: int = _f(lo=1)
     max_frames: int = _f(lo=0)
+    max_skipped: float = _f(**FRACTION)
 
 
 @dataclass(frozen=True)

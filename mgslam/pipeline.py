@@ -8,7 +8,7 @@ so the choice between them (``make_sampler``) is made here, above both.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,6 +23,17 @@ from mgslam.frontend.patchnet import runs_on_torch
 from mgslam.frontend.sampler import PatchSampler, RandomSampler
 from mgslam.frontend.tracker import KeyframeListener, Tracker
 from mgslam.mapping.render_sampler import RenderGuidedSampler
+
+
+def needs_torch(config: Mapping[str, Any]) -> bool:
+    """Whether a part of the configured pipeline runs on torch (mapping, a torch patch flow,
+    the CLIP loop closer)."""
+    flow = config["flow"]
+    return bool(
+        config["mapping"]["enabled"]
+        or config["loop"]["enabled"]
+        or runs_on_torch(flow["kind"], flow)
+    )
 
 
 @dataclass

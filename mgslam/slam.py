@@ -2,32 +2,39 @@
 
 from __future__ import annotations
 
-import resource
-import signal
+import contextlib
 import sys
-import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from mgslam import interrupts
 from mgslam.atomic import write_json
 from mgslam.backend.snapshot import save_snapshot
 from mgslam.config import Config
-from mgslam.data.base import SequenceReader, select_frames
+from mgslam.data.base import SequenceReader, check_skipped, select_frames
 from mgslam.data.prefetch import Prefetcher
 from mgslam.errors import MgslamError
 from mgslam.frontend.flow import to_grey
 from mgslam.frontend.rotation_only import RotationOnlyTracker
 from mgslam.frontend.tracker import KeyframeListener, Tracker
-from mgslam.pipeline import Pipeline, build_pipeline
+from mgslam.pipeline import Pipeline, build_pipeline, needs_torch
+from mgslam.run_summary import (  # noqa: F401 - peak_memory_mb: part of this module's API
+    Tracking,
+    input_record,
+    peak_memory_mb,
+    summary_figures,
+)
+from mgslam.runfolder import RunFolder
 from mgslam.trajectory import Trajectory, write_tum
 
-CHECKPOINT_FRAMES = 100  # the trajectory so far is rewritten every this many frames
+CHECKPOINT_FRAMES = 100  # a partial run is published every this many frames
+CHECKPOINT_SECONDS = 5.0  # or after this many seconds, whichever comes first
 
 
 @dataclass
@@ -40,12 +47,6 @@ class RunResult:
     summary: dict[str, Any]
 
 
-def peak_memory_mb() -> float:
-    """Peak resident memory of this process in MiB."""
-    usage = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return usage / 1024.0 if sys.platform != "darwin" else usage / 2**20
-
-
 def run_slam(
     reader: SequenceReader,
     config: Config,
@@ -53,45 +54,102 @@ def run_slam(
     progress: bool = True,
     source: dict[str, Any] | None = None,
     listeners: Sequence[KeyframeListener] = (),
+    overwrite: bool = True,
 ) -> RunResult:
     """Track ``reader``'s frames with the configured backend and write the run folder.
 
-    ``source`` (e.g. the calibration and ground-truth files given) is recorded with the input in
-    the summary, so ``mgslam render`` and ``eval-map`` can open the frames again. ``listeners``
-    are called with every confirmed keyframe (a live viewer, for example).
+    The folder is written as one unit (``mgslam.runfolder``): it holds the previous run, a
+    checkpoint of this one (``"partial": true``, where it held no complete run) or this run
+    complete; ``overwrite`` False refuses a folder that holds a run. Ctrl-C or SIGTERM keeps
+    what was tracked (``mgslam.interrupts``). ``source`` (e.g. the calibration and ground-truth
+    files given) is recorded with the input in the summary, so ``mgslam render`` and
+    ``eval-map`` can open the frames again. ``listeners`` are called with every confirmed
+    keyframe (a live viewer, for example).
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
-    data = config["data"]
-    parts = build_pipeline(
-        config, reader.intrinsics, listeners, frame_rate=reader.frame_rate(data["stride"])
-    )
-    tracker = parts.tracker
-    _pin_threads_and_seed(config["run"]["threads"], config["run"]["seed"])
-    expected = len(range(0, len(reader), max(data["stride"], 1)))
-    if data["max_frames"]:
-        expected = min(expected, data["max_frames"])
-    frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
-    # reading ahead waits while the patch flow runs on both cores (measured, 200 frames: 4 to 5 %
-    # more frames/s on fr1/xyz and the loop room; the coarse alignment 3.8 against 5.4 ms)
-    tracker.on_flow_done = frames.release
-    run = _track_frames(tracker, frames, out_dir, expected, progress)
-    _finish_tracking(parts, run.failure)
-    elapsed = time.perf_counter() - run.started
-    if run.processed == 0:
-        raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
-    mapping = None
-    if parts.mapper is not None:
-        from mgslam.mapping.outputs import finish_map
-
-        mapping = finish_map(
-            parts.mapper, tracker, out_dir, refine=not run.interrupted, progress=progress
+    with interrupts.handling() as stop, RunFolder(out_dir, overwrite) as folder:
+        data = config["data"]
+        _pin_threads_and_seed(config, config["run"]["threads"], config["run"]["seed"])
+        parts = build_pipeline(
+            config, reader.intrinsics, listeners, frame_rate=reader.frame_rate(data["stride"])
         )
+        if parts.mapper is not None:
+            stop.on_request(parts.mapper.halt.set)
+        expected = len(range(0, len(reader), max(data["stride"], 1)))
+        if data["max_frames"]:
+            expected = min(expected, data["max_frames"])
+        frames = Prefetcher(select_frames(reader, data["stride"], data["max_frames"]))
+        # reading ahead waits while the patch flow runs on both cores (measured, 200 frames: 4 to
+        # 5 % more frames/s on fr1/xyz and the loop room; the coarse alignment 3.8 against 5.4 ms)
+        parts.tracker.on_flow_done = frames.release
+        job = _Job(reader, config, parts, folder, source)
+        with stop.during("tracking"):
+            run = _track_frames(job, frames, expected, progress, stop)
+        if run.processed == 0:
+            raise run.failure or MgslamError("empty sequence: no frames to track", reader.root)
+        mapping, aborted = _finish(job, run, stop, progress)
+        run.interrupted = run.interrupted or stop.requested
+        with stop.during("writing"):
+            if aborted:  # a second interrupt: the trajectory as tracking left it
+                result = _write_tracked(job, run, folder.staging)
+            else:
+                result = _write_outputs(job, run, mapping, folder.staging)
+            folder.publish()
+    result.out_dir = folder.target
+    if run.failure is not None:
+        raise run.failure
+    if run.interrupted or stop.requested:  # (a signal while writing: nothing was cut)
+        raise KeyboardInterrupt
+    return result
+
+
+@dataclass
+class _Job:
+    """What one run works with: input, config, pipeline and run folder."""
+
+    reader: SequenceReader
+    config: Config
+    parts: Pipeline
+    folder: RunFolder
+    source: dict[str, Any] | None
+
+
+def _finish(
+    job: _Job, run: Tracking, stop: interrupts.Interrupts, progress: bool
+) -> tuple[dict[str, Any] | None, bool]:
+    """The last optimization, loops and map refinement; the mapping figures, and True where a
+    second interrupt cut them short (then only the tracked trajectory is written)."""
+    parts = job.parts
+    try:
+        with stop.during("finishing"):
+            _finish_tracking(parts, run.failure is not None or run.interrupted)
+            run.elapsed = time.perf_counter() - run.started  # time_s and fps: without the map
+            if parts.mapper is None:
+                return None, False
+            from mgslam.mapping.outputs import finish_map
+
+            refine = not (run.interrupted or stop.requested)
+            return finish_map(
+                parts.mapper, parts.tracker, job.folder.staging, refine=refine, progress=progress
+            ), False
+    except KeyboardInterrupt:
+        run.interrupted = True
+        if parts.closer is not None:
+            with contextlib.suppress(Exception):
+                parts.closer.close()
+        return None, True
+
+
+def _write_outputs(
+    job: _Job, run: Tracking, mapping: dict[str, Any] | None, out_dir: Path
+) -> RunResult:
+    """Trajectories, snapshot, evaluation, loop index and summary.json into ``out_dir``."""
+    reader, config, parts = job.reader, job.config, job.parts
+    tracker = parts.tracker
     trajectory, keyframes, run.rotation_only = _final_trajectories(tracker, run.rotations)
     write_tum(out_dir / "trajectory.tum", trajectory)
     write_tum(out_dir / "keyframes.tum", keyframes)
     save_snapshot(out_dir / "graph.npz", tracker)
-    summary = _summary(reader, config, parts, run, elapsed, len(trajectory), len(keyframes))
-    summary["input"] = _input_record(reader, data, source)
+    summary = _tracked_summary(job, run, trajectory, keyframes)
     if mapping is not None:
         summary["mapping"] = mapping
     gt = reader.ground_truth()
@@ -99,21 +157,67 @@ def run_slam(
         summary["ate"] = _evaluate(gt, trajectory, out_dir)
     if parts.closer is not None:
         summary.update(_loop_outputs(parts, out_dir))
-    summary["lost_segments"] = _segments(summary["lost_frames"])
     if run.failure is None:
         _warn_about_tracking(tracker, run, summary, config["frontend"]["init_min_parallax"])
     else:
         summary["error"] = f"{type(run.failure).__name__}: {run.failure}"
     write_json(out_dir / "summary.json", summary)
-    if run.failure is not None:
-        raise run.failure
-    if run.interrupted:
-        raise KeyboardInterrupt
     return RunResult(out_dir, trajectory, keyframes, summary)
 
 
+def _write_tracked(job: _Job, run: Tracking, out_dir: Path) -> RunResult:
+    """The trajectories as tracking left them and summary.json (no snapshot, map or loops)."""
+    assert run.tracked is not None
+    trajectory, keyframes = run.tracked
+    write_tum(out_dir / "trajectory.tum", trajectory)
+    write_tum(out_dir / "keyframes.tum", keyframes)
+    summary = _tracked_summary(job, run, trajectory, keyframes)
+    summary["aborted"] = "interrupted again while finishing: trajectories only"
+    write_json(out_dir / "summary.json", summary)
+    return RunResult(out_dir, trajectory, keyframes, summary)
+
+
+def _tracked_summary(
+    job: _Job, run: Tracking, trajectory: Trajectory, keyframes: Trajectory
+) -> dict[str, Any]:
+    """summary.json's figures of the frames tracked so far (input, tracking, backend); the
+    outputs add mapping, ATE and loops."""
+    elapsed = run.elapsed if run.elapsed is not None else time.perf_counter() - run.started
+    summary = summary_figures(
+        job.reader, job.config, job.parts, run, elapsed, len(trajectory), len(keyframes)
+    )
+    summary["input"] = input_record(job.reader, job.config["data"], job.source)
+    summary["lost_segments"] = _segments(summary["lost_frames"])
+    return summary
+
+
+def _tracked_poses(
+    tracker: Tracker, rotations: RotationOnlyTracker
+) -> tuple[Trajectory, Trajectory]:
+    """The finite poses of every frame and keyframe so far (rotation-only before tracking
+    initializes), without touching the tracker's state."""
+    if not tracker.initialized:
+        return rotations.trajectory(), _no_poses()
+    return _finite_poses(tracker.trajectory())[0], _finite_poses(tracker.keyframe_trajectory())[0]
+
+
+def _checkpoint(job: _Job, run: Tracking) -> None:
+    """Publish the frames tracked so far as a partial run (where the target holds no run)."""
+    trajectory, keyframes = _tracked_poses(job.parts.tracker, run.rotations)
+
+    def write(folder: Path) -> None:
+        write_tum(folder / "trajectory.tum", trajectory)
+        write_tum(folder / "keyframes.tum", keyframes)
+        summary = _tracked_summary(job, run, trajectory, keyframes)
+        summary["partial"] = True
+        write_json(folder / "summary.json", summary)
+
+    job.folder.checkpoint(write)
+    run.last_checkpoint = time.perf_counter()
+
+
 def _warn_about_tracking(
-    tracker: Tracker, run: _Tracking, summary: dict[str, Any], min_parallax: float
+    tracker: Tracker, run: Tracking, summary: dict[str, Any], min_parallax: float
 ) -> None:
     """One line each: tracking never initialized, frames before it posed by rotation, losses."""
     if not tracker.initialized:
@@ -145,15 +249,16 @@ def _warn_about_tracking(
         )
 
 
-def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
-    """The tracker's last window, then the loop closer's last loops (none after an error)."""
+def _finish_tracking(parts: Pipeline, cut_short: bool) -> None:
+    """The tracker's last window, then the loop closer's last loops (none after an error or an
+    interrupt)."""
     tracker = parts.tracker
     if tracker.initialized:
         tracker.finish()
     if parts.closer is not None:
-        if failure is None:  # the last loops, then poses
+        if not cut_short:  # the last loops, then poses
             parts.closer.finish(tracker if tracker.initialized else None)
-        else:  # no more optimization after an error: the outputs keep what was tracked
+        else:  # no more loop search: the outputs keep what was tracked
             parts.closer.close()
 
 
@@ -166,36 +271,25 @@ def _loop_outputs(parts: Pipeline, out_dir: Path) -> dict[str, Any]:
     return {"loops": parts.closer.loops, "loop_detection": parts.closer.stats()}
 
 
-@dataclass
-class _Tracking:
-    """How the frame loop went: frames tracked, time spent reading, how it ended."""
-
-    started: float
-    rotations: RotationOnlyTracker  # the frames until tracking initializes
-    processed: int = 0
-    read_time: float = 0.0
-    first_frame_at: float | None = None  # Unix time the first frame was tracked (start-up)
-    interrupted: bool = False
-    failure: Exception | None = None
-    rotation_only: list[int] = field(default_factory=list)  # frames posed by rotation alone
-
-
 def _track_frames(
-    tracker: Tracker, frames: Prefetcher, out_dir: Path, expected: int, progress: bool
-) -> _Tracking:
-    """Feed ``frames`` to ``tracker`` until they end, Ctrl-C, or an error (kept, not raised)."""
-    run = _Tracking(
-        started=time.perf_counter(), rotations=RotationOnlyTracker(tracker.intrinsics.K)
-    )
+    job: _Job, frames: Prefetcher, expected: int, progress: bool, stop: interrupts.Interrupts
+) -> Tracking:
+    """Feed ``frames`` to the tracker until they end, an interrupt, or an error (kept, not
+    raised); a checkpoint after the first frame, then every CHECKPOINT_FRAMES frames or
+    CHECKPOINT_SECONDS, whichever comes first."""
+    tracker = job.parts.tracker
+    run = Tracking(started=time.perf_counter(), rotations=RotationOnlyTracker(tracker.intrinsics.K))
     bar = tqdm(total=expected, unit="frame", desc="tracking", disable=not progress, file=sys.stderr)
-    stop = _DeferredInterrupt()
+    share = float(job.config["data"]["max_skipped"])
     try:
+        ended = False
         while not stop.requested:
             t = time.perf_counter()
             frames.hold()
             frame = next(frames, None)
             run.read_time += time.perf_counter() - t
             if frame is None:
+                ended = True
                 break
             if not tracker.initialized:
                 run.rotations.add(frame.index, frame.timestamp, to_grey(frame.image))
@@ -205,13 +299,21 @@ def _track_frames(
             if run.processed == 1:
                 run.first_frame_at = time.time()
             bar.update(1)
-            if run.processed % CHECKPOINT_FRAMES == 0:
-                _checkpoint(tracker, out_dir)
+            since = time.perf_counter() - run.last_checkpoint
+            if (
+                run.processed == 1
+                or run.processed % CHECKPOINT_FRAMES == 0
+                or since >= CHECKPOINT_SECONDS
+            ):
+                _checkpoint(job, run)
             if run.processed % 10 == 0:
                 bar.set_postfix(
                     kf=len(tracker.keyframes),
                     fps=f"{run.processed / (time.perf_counter() - run.started):.1f}",
                 )
+            check_skipped(job.reader, run.processed, share, final=False)
+        if ended:
+            check_skipped(job.reader, run.processed, share, final=True)
         run.interrupted = stop.requested
     except KeyboardInterrupt:
         run.interrupted = True
@@ -220,8 +322,9 @@ def _track_frames(
         run.failure = exc
     finally:
         frames.close()
-        stop.restore()
         bar.close()
+    if run.processed:
+        run.tracked = _tracked_poses(tracker, run.rotations)
     return run
 
 
@@ -272,123 +375,21 @@ def _before_first_keyframe(
     return rotations.anchored(first, trajectory.poses[at[0]])
 
 
-def _lost_frames(tracker: Tracker, rotations: RotationOnlyTracker) -> list[int]:
-    """Frames without a tracked pose: those the tracker lost; before any initialization every
-    frame, or (rotation-only poses) those whose rotation came from no homography."""
-    if tracker.initialized:
-        return tracker.stats.lost
-    if rotations.frames:
-        return list(rotations.unmatched)
-    return sorted(set(tracker.stats.lost) | {r.frame for r in tracker.records})
-
-
-def _summary(
-    reader: SequenceReader,
-    config: Config,
-    parts: Pipeline,
-    run: _Tracking,
-    elapsed: float,
-    posed: int,
-    keyframes: int,
-) -> dict[str, Any]:
-    """The run's summary.json figures (input, mapping, ATE and loops are added after)."""
-    tracker, backend = parts.tracker, parts.backend
-    timings = dict(tracker.stats.timings)
-    timings["read"] = run.read_time
-    updates = [s.seconds for s in backend.history]
-    return {
-        "sequence": reader.name,
-        "dataset": reader.kind,
-        "backend": config["backend"]["kind"],
-        "flow": config["flow"]["kind"],
-        "frames": run.processed,
-        "initialized": tracker.initialized,
-        "rotation_only": not tracker.initialized and posed > 0,
-        "rotation_only_frames": run.rotation_only,
-        "frames_with_pose": posed,
-        "keyframes": keyframes,
-        "window_frames": {"optimization": tracker.window, "patch_lifetime": tracker.lifetime},
-        "lost_frames": _lost_frames(tracker, run.rotations),
-        "segments": tracker.stats.segments,
-        "segment_depths": tracker.stats.segment_depths,
-        "relocated_frames": tracker.stats.relocated,
-        "joins": tracker.stats.joins,
-        "interrupted": run.interrupted,
-        "skipped_frames": list(getattr(reader, "skipped", [])),
-        "variables": backend.num_variables(),
-        "factors": backend.num_factors(),
-        "edges": int(sum(len(e.patches) for e in tracker.graph.edges.values())),
-        "solver_recoveries": backend.recoveries,
-        "loops": [],
-        "time_s": elapsed,
-        "first_frame_at": run.first_frame_at,
-        "fps": run.processed / elapsed if elapsed > 0 else 0.0,
-        "time_per_stage_s": timings,
-        "backend_update_ms": {
-            "median": float(np.median(updates) * 1e3) if updates else 0.0,
-            "max": float(np.max(updates) * 1e3) if updates else 0.0,
-            "count": len(updates),
-        },
-        "peak_memory_mb": peak_memory_mb(),
-        "config": config.to_dict(),
-    }
-
-
-def _input_record(
-    reader: SequenceReader, data: Any, source: dict[str, Any] | None
-) -> dict[str, Any]:
-    """What ``mgslam render`` and ``eval-map`` need to open the frames again."""
-    return {
-        "path": str(Path(reader.root).resolve()),
-        "kind": reader.kind,
-        "width": reader.intrinsics.width,
-        "height": reader.intrinsics.height,
-        "stride": data["stride"],
-        "max_frames": data["max_frames"],
-        "intrinsics": reader.intrinsics.vector.tolist(),
-        **(source or {}),
-    }
-
-
-def _pin_threads_and_seed(threads: int, seed: int) -> None:
-    """``run.threads`` > 0 pins OpenCV (and torch, where loaded) to that many threads; OpenCV's
-    RANSAC generator restarts from ``seed`` so runs in one process repeat. numpy's BLAS reads
-    OMP_NUM_THREADS/OPENBLAS_NUM_THREADS at import: set those in the environment."""
+def _pin_threads_and_seed(config: Config, threads: int, seed: int) -> None:
+    """``run.threads`` > 0 pins OpenCV and torch to that many threads, before any part of the
+    pipeline starts a thread (torch is imported here where a part runs on it, so no worker
+    thread is importing it meanwhile); OpenCV's RANSAC generator restarts from ``seed`` so runs
+    in one process repeat. numpy's BLAS reads OMP_NUM_THREADS/OPENBLAS_NUM_THREADS at import:
+    set those in the environment."""
     import cv2
 
     cv2.setRNGSeed(int(seed))
     if threads > 0:
         cv2.setNumThreads(int(threads))
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(int(threads))
+        if needs_torch(config) or "torch" in sys.modules:
+            import torch
 
-
-class _DeferredInterrupt:
-    """Ctrl-C while tracking ends the run after the current frame (so the tracker's state stays
-    consistent and the outputs can be written); a second Ctrl-C interrupts at once."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._previous: Any = None
-        if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handle)
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupt: stopping after this frame (Ctrl-C again to abort)", file=sys.stderr)
-
-    def restore(self) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
-            self._previous = None
-
-
-def _checkpoint(tracker: Tracker, out_dir: Path) -> None:
-    """The trajectory so far, written atomically (what a killed run leaves behind)."""
-    if tracker.initialized:
-        write_tum(out_dir / "trajectory.tum", _finite_poses(tracker.trajectory())[0])
+            torch.set_num_threads(int(threads))
 
 
 def _finite_poses(

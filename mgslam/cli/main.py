@@ -14,10 +14,12 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
-from mgslam import __version__
+from mgslam import __version__, interrupts
 from mgslam.errors import MgslamError
+from mgslam.runfolder import warn_partial
 
 SUBCOMMANDS = (
     "run",
@@ -56,20 +58,61 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        status = args.func(args)
-    except MgslamError as exc:
-        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:  # a file the library did not name: still one line, the file in it
-        print(f"mgslam {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"mgslam {args.command}: interrupted", file=sys.stderr)
-        return 130
+    """The command: Ctrl-C and SIGTERM are handled from the start (``mgslam.interrupts``)."""
+    with interrupts.handling() as stop:
+        words = [w for w in (sys.argv[1:] if argv is None else argv) if not w.startswith("-")]
+        command = f"mgslam {words[0]}" if words and words[0] in SUBCOMMANDS else "mgslam"
+        try:
+            if stop.requested:  # while the libraries loaded (mgslam.interrupts.defer_early)
+                raise KeyboardInterrupt
+            parser = build_parser()
+            args = parser.parse_args(argv)
+            command = f"mgslam {args.command}"
+            _note_partial_runs(args)
+            status = args.func(args)
+        except KeyboardInterrupt:
+            return _interrupted(command, stop, argv is None)
+        except (MgslamError, OSError) as exc:  # OSError: a file the library did not name
+            if stop.requested:
+                return _interrupted(command, stop, argv is None)
+            print(f"{command}: error: {exc}", file=sys.stderr)
+            return 2
+        except Exception:
+            # an interrupt inside an import or a C extension can surface as another error
+            # (open3d: ImportError "initialization failed")
+            if stop.requested:
+                return _interrupted(command, stop, argv is None)
+            raise
     return int(status or 0)
+
+
+def _interrupted(command: str, stop: interrupts.Interrupts, program: bool) -> int:
+    """One line; exit status 128 + the signal (130 for Ctrl-C). As the program (not called
+    in-process), it ends at once: a C++ library whose start-up the interrupt cut short can
+    abort the interpreter's shutdown ("terminate called without an active exception"); every
+    output is written and synced by then."""
+    print(f"{command}: interrupted", file=sys.stderr)
+    if program:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(stop.exit_status)
+    return stop.exit_status
+
+
+RUN_ARGUMENTS = ("run", "run_dir", "est")  # the arguments that name a run folder or its file
+
+
+def _note_partial_runs(args: argparse.Namespace) -> None:
+    """A note on stderr for each run folder (or file in one) the command reads that holds a
+    partial run (``mgslam.runfolder``); ``mgslam run`` writes runs and is left out."""
+    if args.command == "run":
+        return
+    for name in RUN_ARGUMENTS:
+        values = getattr(args, name, None)
+        for value in values if isinstance(values, list) else [values]:
+            if isinstance(value, str | os.PathLike):
+                path = Path(value)
+                warn_partial(path if path.is_dir() else path.parent)
 
 
 if __name__ == "__main__":

@@ -122,6 +122,7 @@ class Mapper(MapTraining):
         self._error: BaseException | None = None
         self._submitted: list[int] = []  # keyframes handed over (touched by the caller only)
         self._thread: threading.Thread | None = None
+        self.halt = threading.Event()  # set on an interrupt: training stops, the map as it is
         if threaded:
             self._thread = threading.Thread(target=self._worker, name="mapper", daemon=True)
             self._thread.start()

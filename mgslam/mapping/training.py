@@ -30,6 +30,7 @@ class MapTraining:
 
     cfg: dict[str, Any]
     views: list[View]
+    halt: Any  # threading.Event: set on an interrupt
 
     def refine(
         self,
@@ -115,7 +116,7 @@ class MapTraining:
         order: list[int] = []
         last = time.perf_counter()
         done = 0
-        while len(self.map) and not budget.over():
+        while len(self.map) and not budget.over() and not self.halt.is_set():
             if not order:
                 order = list(self.rng.permutation(len(views)))
             view = views[order.pop()]
