@@ -22,7 +22,7 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +82,24 @@ def check_target(out: Path, overwrite: bool) -> None:
             raise _busy(out, held) from None
         lock.release()
     _check_contents(out, overwrite)
+
+
+@contextlib.contextmanager
+def editing(folder: str | Path) -> Iterator[Path]:
+    """Hold ``folder``'s run lock while a command rewrites files in it (``mgslam map``);
+    MgslamError where another process writes it."""
+    folder = Path(folder)
+    lock = FileLock(_lock_path(folder.absolute()))
+    try:
+        lock.acquire()
+    except LockHeld as held:
+        raise _busy(folder, held) from None
+    except FileNotFoundError:
+        raise MgslamError("no such run folder", folder) from None
+    try:
+        yield folder
+    finally:
+        lock.release()
 
 
 def _check_contents(out: Path, overwrite: bool) -> None:

@@ -11,10 +11,9 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PAGES = [README, *sorted((ROOT / "docs").rglob("*.md"))]
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s#]+)(?:#[^)]*)?\)")
+
+
 # pictures made by a command of a run that lands separately (mgslam eval-map --sheet)
-PENDING = {ROOT / "docs" / "images" / "sheet_real.png"}
-
-
 def test_readme_is_short_and_starts_with_the_commands() -> None:
     lines = README.read_text().splitlines()
     assert len(lines) <= 250
@@ -34,7 +33,7 @@ def test_links_and_pictures_exist(page: Path) -> None:
         if "://" in target or target.startswith("mailto:"):
             continue
         path = (page.parent / target).resolve()
-        assert path.exists() or path in PENDING, f"{page.name}: {target} does not exist"
+        assert path.exists(), f"{page.name}: {target} does not exist"
     for banned in ("../shared/data", "the issue's"):
         assert banned not in text, f"{page.name} says {banned!r}"
 

@@ -123,3 +123,15 @@ def test_eval_map_sheet_and_camera_model(
     result = json.loads(out.read_text())
     assert result["poses"].startswith("tracked, moved")
     assert result["non_keyframes"]["psnr"] > 10
+
+
+def test_map_is_refused_while_another_process_writes_the_run(
+    refined_run: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mgslam.locks import file_lock
+
+    before = (refined_run / "map.ply").read_bytes()
+    with file_lock(refined_run.parent / f".{refined_run.name}.lock", wait=False):
+        assert main(["map", str(refined_run), *STEPS]) == 2
+    assert "being written by another mgslam run" in capsys.readouterr().err
+    assert (refined_run / "map.ply").read_bytes() == before

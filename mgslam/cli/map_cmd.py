@@ -63,15 +63,16 @@ def mapping_overrides(texts: list[str]) -> dict[str, Any]:
 def main(args: argparse.Namespace) -> int:
     from mgslam.device import resolve_device
     from mgslam.mapping.postprocess import MapRefinement
+    from mgslam.runfolder import editing
 
     device = str(resolve_device(args.device))
-    refinement = MapRefinement(
-        args.run_dir, mapping_overrides(args.overrides), device=device, held_out=args.held_out
-    )
+    overrides = mapping_overrides(args.overrides)
     minutes = args.minutes if args.minutes is not None else (None if args.steps else 5.0)
     seconds = 60.0 * minutes if minutes else 0.0
-    refinement.run(steps=args.steps or 0, seconds=seconds, progress=not args.quiet)
-    record = refinement.write()
+    with editing(args.run_dir):  # no run writes the folder meanwhile
+        refinement = MapRefinement(args.run_dir, overrides, device=device, held_out=args.held_out)
+        refinement.run(steps=args.steps or 0, seconds=seconds, progress=not args.quiet)
+        record = refinement.write()
     before, after = record["held_out_psnr_before"], record["held_out_psnr_after"]
     held = (
         f", held-out PSNR {before:.2f} -> {after:.2f} dB (1/2 resolution)"
