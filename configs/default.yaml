@@ -28,6 +28,8 @@ frontend:
   border: 8                 # px margin kept free of patch centres
   max_edge_rotation: 0.0    # degrees a target camera may be turned from a patch's host for an
                             # edge between them (0: no limit)
+  nonkeyframe_iterations: 3 # Gauss-Newton steps of the final pass that refines each dropped
+                            # frame's pose against the final keyframes and depths (0: off)
 
 flow:
   kind: learned             # patch flow: lk | learned (LK refined by the shipped head) | dpvo

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import Protocol
 
 import gtsam
@@ -319,9 +320,12 @@ def pair_quadratics(
     return out
 
 
-def _quadratics_chunk(
+def _whitened_batches(
     edges: Sequence[PairEdges], points: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
-) -> list[PairQuadratic]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Whitened residuals (n, 2) and Jacobians (n, 2, 12), (n, 2) of many edge batches, each at
+    its (host pose, target pose, host depths), in one vectorized pass; with the batches' edge
+    counts and depth vectors."""
     first = edges[0]
     settings = (first.fxy, first.huber, first.min_depth)
     if any((e.fxy, e.huber, e.min_depth) != settings for e in edges):
@@ -347,6 +351,37 @@ def _quadratics_chunk(
     if any(w.ndim == 2 for w in sqrt_w):  # per-axis weights: give the scalar ones both axes
         sqrt_w = [w if w.ndim == 2 else np.repeat(w[:, None], 2, axis=1) for w in sqrt_w]
     res, jp, jd = _whiten(res, jp, jd, np.concatenate(sqrt_w), first.huber)
+    assert jp is not None and jd is not None
+    return res, jp, jd, counts, depths
+
+
+def target_normal_equations(
+    edges: Sequence[PairEdges],
+    points: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    groups: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton systems of target poses alone (hosts and depths held) of edge batches at
+    their (host pose, target pose, host depths), summed over runs of batches that begin at
+    batch ``groups`` (runs that share one target pose).
+
+    Returns per run ``J^T J`` (g, 6, 6), ``J^T r`` (g, 6) and the squared whitened error (g,),
+    for gtsam's right perturbation of the target pose.
+    """
+    res, jp, _, counts, _ = _whitened_batches(edges, points)
+    bounds = np.concatenate(
+        [np.concatenate([[0], np.cumsum(counts)])[np.asarray(groups)], [len(res)]]
+    )
+    rows = np.ascontiguousarray(jp[:, :, 6:12]).reshape(-1, 6)  # two rows per edge
+    hessians = np.stack([rows[2 * a : 2 * b].T @ rows[2 * a : 2 * b] for a, b in pairwise(bounds)])
+    gradients = np.add.reduceat(rows * res.reshape(-1, 1), 2 * bounds[:-1], axis=0)
+    errors = np.add.reduceat(res[:, 0] ** 2 + res[:, 1] ** 2, bounds[:-1])
+    return hessians, gradients, errors
+
+
+def _quadratics_chunk(
+    edges: Sequence[PairEdges], points: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]]
+) -> list[PairQuadratic]:
+    res, jp, jd, counts, depths = _whitened_batches(edges, points)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     g_pose = -np.add.reduceat(jp[:, 0] * res[:, :1] + jp[:, 1] * res[:, 1:], starts, axis=0)
     cross_edges = jp[:, 0] * jd[:, :1] + jp[:, 1] * jd[:, 1:]

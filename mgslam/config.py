@@ -104,6 +104,7 @@ class FrontendConfig:
     sampler: str = _f(choices=("random", "render", "auto"))
     border: int = _f(lo=0)
     max_edge_rotation: float = _f(lo=0)
+    nonkeyframe_iterations: int = _f(lo=0)
 
 
 @dataclass(frozen=True)

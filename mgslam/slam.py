@@ -97,6 +97,7 @@ def run_slam(
     gt = reader.ground_truth()
     if gt is not None and len(trajectory) >= 3 and tracker.initialized:
         summary["ate"] = _evaluate(gt, trajectory, out_dir)
+        summary["ate_keyframes"] = _evaluate(gt, keyframes) if len(keyframes) >= 3 else None
     if parts.closer is not None:
         summary.update(_loop_outputs(parts, out_dir))
     summary["lost_segments"] = _segments(summary["lost_frames"])
@@ -146,7 +147,8 @@ def _warn_about_tracking(
 
 
 def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
-    """The tracker's last window, then the loop closer's last loops (none after an error)."""
+    """The tracker's last window, the loop closer's last loops, then the final pass over the
+    dropped frames (neither after an error)."""
     tracker = parts.tracker
     if tracker.initialized:
         tracker.finish()
@@ -155,6 +157,8 @@ def _finish_tracking(parts: Pipeline, failure: Exception | None) -> None:
             parts.closer.finish(tracker if tracker.initialized else None)
         else:  # no more optimization after an error: the outputs keep what was tracked
             parts.closer.close()
+    if tracker.initialized and failure is None:
+        tracker.refine_nonkeyframes()
 
 
 def _loop_outputs(parts: Pipeline, out_dir: Path) -> dict[str, Any]:
@@ -307,6 +311,7 @@ def _summary(
         "rotation_only_frames": run.rotation_only,
         "frames_with_pose": posed,
         "keyframes": keyframes,
+        "nonkeyframes_refined": len(tracker.nonkeyframes.refined),
         "window_frames": {"optimization": tracker.window, "patch_lifetime": tracker.lifetime},
         "lost_frames": _lost_frames(tracker, run.rotations),
         "segments": tracker.stats.segments,
@@ -418,17 +423,22 @@ def _spans(frames: list[int]) -> str:
     return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in _segments(frames))
 
 
-def _evaluate(gt: Trajectory, est: Trajectory, out_dir: Path) -> dict[str, Any] | None:
-    """ATE against ground truth and the trajectory plot; None when they cannot be associated."""
+def _evaluate(
+    gt: Trajectory, est: Trajectory, out_dir: Path | None = None
+) -> dict[str, Any] | None:
+    """ATE and RPE (1 frame) against ground truth and, given ``out_dir``, the trajectory plot;
+    None when they cannot be associated."""
     from mgslam.eval.metrics import ate, evaluate
     from mgslam.eval.plot import plot_trajectories
 
     try:
         figures = evaluate(gt, est, align="sim3", max_diff=0.02)
-        result = ate(gt, est, "sim3", 0.02)
+        result = None if out_dir is None else ate(gt, est, "sim3", 0.02)
     except MgslamError as exc:
         print(f"warning: no ATE: {exc}", file=sys.stderr)
         return None
+    if out_dir is None or result is None:
+        return figures
     title = f"ATE RMSE {figures['ate.rmse']:.4f} m (Sim(3))"
     plot_trajectories(result.gt, result.est_aligned, out_dir / "trajectory.png", title)
     return figures

@@ -235,5 +235,9 @@ def _report(s: dict, loop_enabled: bool) -> None:
         still = ate.get("ate.still_rmse")
         reference = "" if still is None else f" (a camera that never moves: {still:.4f} m)"
         print(f"ATE RMSE (Sim(3)): {ate['ate.rmse']:.4f} m over {ate['matched']} poses{reference}")
+        print(
+            f"RPE over {ate['rpe.delta']} frame: {ate['rpe.trans.rmse']:.4f} m, "
+            f"{ate['rpe.rot.rmse_deg']:.3f} deg RMSE"
+        )
     if loop_enabled:
         print(f"loop closures: {len(s['loops'])}")

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mgslam.backend.solvers import GraphBackend
+from mgslam.backend.solvers import EdgeBatch, GraphBackend
 from mgslam.factors.batches import BatchKind
 from mgslam.factors.reprojection import PairEdges
 from mgslam.frontend.flow_types import FlowResult, PatchFlow
@@ -195,11 +195,16 @@ class WindowEdges:
         self.timings["flow"] += time.perf_counter() - t
         return bool(requests)
 
-    def remove_frame(self, frame: int) -> None:
-        """Drop ``frame`` from the graph with the batches of every edge set touching it."""
+    def remove_frame(self, frame: int) -> list[EdgeBatch]:
+        """Drop ``frame`` from the graph with the batches of every edge set touching it; returns
+        the measurements of those batches."""
+        removed = []
         for edge_set in self.graph.remove_frame(frame):
+            if edge_set.name in self.backend.edge_batches:
+                removed.append(self.backend.edge_batches[edge_set.name])
             self.backend.remove(edge_set.name)
             self.names.pop(edge_set.name, None)
+        return removed
 
     def freeze_outside(self, window: set[int]) -> None:
         """Freeze the batches into frames that left the ``window``."""

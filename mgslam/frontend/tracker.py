@@ -36,14 +36,10 @@ from mgslam.frontend.flow_types import PatchFlow
 from mgslam.frontend.initializer import MIN_POINTS, Initializer, TwoView
 from mgslam.frontend.keyframes import Keyframe, KeyframePolicy
 from mgslam.frontend.locator import Locator, MotionState, predict_pose
+from mgslam.frontend.nonkeyframes import NonKeyframes
 from mgslam.frontend.patch_graph import PatchGraph, pixel_colours
 from mgslam.frontend.projection import PatchProjector
-from mgslam.frontend.records import (
-    FrameRecord,
-    frame_trajectory,
-    graph_trajectory,
-    rebase_dropped,
-)
+from mgslam.frontend.records import FrameRecord, frame_trajectory, graph_trajectory, rebase_dropped
 from mgslam.frontend.remeasure import Remeasured, remeasure
 from mgslam.frontend.sampler import PatchSampler
 from mgslam.frontend.segments import SegmentMaps
@@ -121,6 +117,7 @@ class Tracker:
         )
         thresholds = (config.keyframe_threshold, config.keyframe_rotation_weight)
         self.keyframe_policy = KeyframePolicy(self.graph, backend, projector, *thresholds)
+        self.nonkeyframes = NonKeyframes(backend, config.nonkeyframe_iterations)
         self._rgb: dict[int, np.ndarray] = {}  # candidate keyframes' images until confirmed
         self._confirmed: set[int] = set()
         self.keyframe_listeners: list[KeyframeListener] = []
@@ -216,6 +213,11 @@ class Tracker:
         done = remeasure(self.edges, {**images, **self.images}, always, budget, threshold)
         self.stats.timings["loop_remeasure"] += done.seconds
         return done
+
+    def refine_nonkeyframes(self) -> None:
+        """The final pass over the dropped frames' poses (``mgslam.frontend.nonkeyframes``)."""
+        seconds = self.nonkeyframes.refine(self.records, self.graph.frames)
+        self.stats.timings["final_pass"] += seconds
 
     def trajectory(self) -> Trajectory:
         """Every processed frame's pose (keyframes from the backend, others relative to them)."""
@@ -463,7 +465,7 @@ class Tracker:
             return
         k, i = redundant
         relative = invert_pose(self.backend.pose(i)) @ self.backend.pose(k)
-        self.edges.remove_frame(k)
+        self.nonkeyframes.keep(k, self.edges.remove_frame(k))
         self.images.pop(k, None)
         self.locator.forget(k)
         self._rgb.pop(k, None)
