@@ -76,6 +76,7 @@ def summary_figures(
         "rotation_only_frames": run.rotation_only,
         "frames_with_pose": posed,
         "keyframes": keyframes,
+        "nonkeyframes_refined": len(tracker.nonkeyframes.refined),
         "window_frames": {"optimization": tracker.window, "patch_lifetime": tracker.lifetime},
         "lost_frames": lost_frames(tracker, run.rotations),
         "segments": tracker.stats.segments,

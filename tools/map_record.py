@@ -86,11 +86,7 @@ def run_case(case: Case, work: Path, frames: int, extra: list[str]) -> list[str 
     mapping = summary.get("mapping") or {}
     psnr = ssim = "-"
     if mapping:
-        # scoring only (not timed): one torch thread, as two spin for minutes on a busy 2-core CPU
-        subprocess.run([MGSLAM, "eval-map", str(out), "--every", "3", "--no-lpips", "--json",
-                        str(out / "eval.json")], capture_output=True, check=True,
-                       env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
-        group = json.loads((out / "eval.json").read_text())["non_keyframes"]
+        group = eval_map(out)
         psnr, ssim = f"{group['psnr']:.2f}", f"{group['ssim']:.3f}"
     ate = (summary.get("ate") or {}).get("ate.rmse")
     print(f"{case.name}: {wall:.1f} s, PSNR {psnr}, SSIM {ssim}", file=sys.stderr)
@@ -125,8 +121,10 @@ def timed(command: list[str]) -> tuple[float, float]:
 
 
 def eval_map(out: Path) -> dict:
-    subprocess.run([MGSLAM, "eval-map", str(out), "--every", "3", "--no-lpips", "--json",
-                    str(out / "eval.json")], capture_output=True, check=True,
+    """``mgslam eval-map``'s figures of the frames between keyframes (not timed: one torch
+    thread, as two spin for minutes on a busy 2-core CPU)."""
+    subprocess.run([MGSLAM, "eval-map", str(out), "--every", "3", "--no-lpips", "--overwrite",
+                    "--json", str(out / "eval.json")], capture_output=True, check=True,
                    env={**os.environ, "OMP_NUM_THREADS": "1"})  # fmt: skip
     return json.loads((out / "eval.json").read_text())["non_keyframes"]
 
