@@ -75,6 +75,18 @@ def add_output_flags(
     p.add_argument("--overwrite", action="store_true", help=overwrite)
 
 
+def add_overrides(p: argparse.ArgumentParser, example: str) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``overrides``."""
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help=f"override one config key, e.g. --set {example}",
+    )
+
+
 def add_json(p: argparse.ArgumentParser, what: str = "the figures") -> None:
     """``--json FILE``: ``what`` as JSON in FILE (``-``: standard output)."""
     p.add_argument("--json", metavar="FILE", help=f"write {what} as JSON to FILE ('-': stdout)")

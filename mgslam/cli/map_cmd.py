@@ -15,10 +15,11 @@ def register(subparsers: Any) -> None:
         "map",
         help="refine a finished run's Gaussian map from its keyframes and optimized poses",
         description="Refine the run's map.ply (or build one from the keyframes' patches where the "
-        "run had --no-map) over all keyframes: exposures, keyframe poses and density control "
-        "included. Writes map.ply (the old one kept until the new one is complete), "
-        "keyframes_refined.tum, exposure.json, map_refinement.csv and map_refinement.png (the "
-        "held-out PSNR over steps) into the run folder.",
+        "run had --no-map) over all keyframes, with density control, and per-keyframe exposures "
+        "and pose refinement where the mapping settings turn them on. Writes map.ply (the old "
+        "one kept until the new one is complete), map_refinement.csv and map_refinement.png (the "
+        "held-out PSNR over steps), keyframes_refined.tum and exposure.json (where on) into the "
+        "run folder, and its figures into summary.json (map_refinement).",
     )
     cli.add_run_folder(p, "run_dir")
     budget = p.add_mutually_exclusive_group()
@@ -33,14 +34,7 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="frames between keyframes rendered to follow the refinement (0: none)",
     )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override a mapping key, e.g. --set mapping.exposure=none",
-    )
+    cli.add_overrides(p, "mapping.exposure=channel (mapping keys only)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=main)

@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from mgslam.cli.arguments import add_command
+from mgslam.cli.arguments import add_command, add_overrides
 from mgslam.device import DEVICES
 from mgslam.errors import MgslamError
 from mgslam.runfolder import check_target
@@ -55,14 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="YAML config layered over configs/default.yaml and the dataset preset (repeatable)",
     )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        dest="overrides",
-        help="override one config key, e.g. --set frontend.patches_per_frame=64",
-    )
+    add_overrides(p, "frontend.patches_per_frame=64")
     p.add_argument(
         "--dataset",
         metavar="KIND",
