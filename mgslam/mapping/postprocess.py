@@ -38,7 +38,7 @@ from mgslam.mapping.outputs import (
 )
 from mgslam.mapping.ply import read_ply
 from mgslam.mapping.views import render_snapshot, scaled_intrinsics
-from mgslam.trajectory import Trajectory, read_tum
+from mgslam.trajectory import read_tum
 
 CURVE_CSV = "map_refinement.csv"
 CURVE_PNG = "map_refinement.png"
@@ -98,26 +98,6 @@ def frames_by_time(source: dict[str, Any], stamps: np.ndarray) -> Iterator[tuple
         j = nearest_index(wanted, frame.timestamp)
         if abs(wanted[j] - frame.timestamp) <= 1e-4:
             yield float(wanted[j]), frame
-
-
-def world_corrections(
-    keyframes: Trajectory, refined: Trajectory | None
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Keyframe times and each keyframe's map-frame correction ``refined @ tracked^-1``."""
-    if refined is None or len(refined) != len(keyframes):
-        return keyframes.timestamps, [np.eye(4)] * len(keyframes)
-    return keyframes.timestamps, [
-        r @ np.linalg.inv(k) for r, k in zip(refined.poses, keyframes.poses, strict=True)
-    ]
-
-
-def corrected_pose(
-    stamps: np.ndarray, corrections: list[np.ndarray], t: float, pose: np.ndarray
-) -> np.ndarray:
-    """A frame's pose moved by the correction of its nearest keyframe in time."""
-    if len(stamps) == 0:
-        return pose
-    return corrections[nearest_index(stamps, t)] @ pose
 
 
 class MapRefinement:
@@ -278,7 +258,7 @@ class MapRefinement:
         start = time.perf_counter()
         every_s = seconds / checks if seconds > 0 else 0.0
         every_steps = max(steps // checks, 1) if steps > 0 else 0
-        state = {"next_s": every_s, "bar": None}
+        state = {"next_s": every_s}
         self.curve.add(0, 0.0, float("nan"), self.held_out_psnr())
 
         def on_step(mapper: Mapper, step: int, loss: float) -> None:

@@ -131,7 +131,7 @@ class MapTraining:
                 loss = loss + aniso_w * anisotropy_penalty(act["scales"], aniso_max)
             loss = loss + self.cameras.prior([view.frame], exposure_w, pose_w)
             loss.backward()
-            if budget.densify:
+            if budget.densify and budget.densifying():
                 viewmat = self.cameras.viewmat(view.frame, self.poses[view.frame]).detach()
                 self.density.accumulate(self.map, viewmat, intr.fx, intr.width)
             lr = decay[0] * (decay[1] / decay[0]) ** budget.local_progress()
@@ -170,7 +170,8 @@ class MapTraining:
                 else self._images_at(view, downscale)
             )
             with torch.no_grad():
-                rgb = self._render_view(snap.__dict__, view.frame, downscale).rgb
+                out = self._render_view(snap.__dict__, view.frame, downscale)
+                rgb = self.cameras.expose(out.rgb, view.frame)
             values.append(psnr(rgb.clamp(0, 1), image))
         return float(np.mean(values))
 
