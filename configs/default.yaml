@@ -115,6 +115,7 @@ mapping:
   refine_lr_start: 0.5      # mgslam map: the same from this multiple (its map starts without
   refine_lr_end: 0.1        # optimizer state) to this one
   mode: dense               # paper: Gaussians from the keyframes' patches only; dense: + seeds
+                            # (the paper also had no densification: densify_until 0)
   seed_stride: 8            # px grid of extra Gaussians where the map renders badly (0: none)
   seed_downscale: 8         # ... judged by one render at 1/k resolution per keyframe
   seed_alpha: 0.9           # ... where the rendered opacity is below this
