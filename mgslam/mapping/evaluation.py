@@ -25,7 +25,7 @@ from mgslam.errors import MgslamError
 from mgslam.mapping.cameras import nearest_index
 from mgslam.mapping.gaussians import MapSnapshot
 from mgslam.mapping.losses import psnr, ssim
-from mgslam.mapping.outputs import EXPOSURE_NAME, MAP_NAME, REFINED_KEYFRAMES_NAME
+from mgslam.mapping.outputs import MAP_NAME, read_exposures, read_refined_keyframes
 from mgslam.mapping.ply import read_ply
 from mgslam.mapping.views import render_snapshot
 from mgslam.trajectory import Trajectory, read_tum
@@ -63,9 +63,8 @@ class MappedRun:
         }
 
 
-def load_run(run_dir: str | Path) -> MappedRun:
-    """The map, poses and input description of a run folder; MgslamError naming what is missing."""
-    root = Path(run_dir)
+def read_run_summary(root: Path) -> dict[str, Any]:
+    """A run folder's ``summary.json`` with its input record; MgslamError naming what is wrong."""
     summary_path = root / "summary.json"
     if not summary_path.is_file():
         raise MgslamError("not a run folder (no summary.json)", root)
@@ -76,6 +75,20 @@ def load_run(run_dir: str | Path) -> MappedRun:
     source = summary.get("input") if isinstance(summary, dict) else None
     if not isinstance(source, dict) or not {"intrinsics", "width", "height"} <= set(source):
         raise MgslamError("summary has no input record (run made by an older mgslam)", summary_path)
+    return summary
+
+
+def input_intrinsics(source: dict[str, Any]) -> Intrinsics:
+    """The intrinsics of the frames a run tracked, from its summary's input record."""
+    fx, fy, cx, cy = (float(v) for v in source["intrinsics"])
+    return Intrinsics(fx, fy, cx, cy, int(source["width"]), int(source["height"]))
+
+
+def load_run(run_dir: str | Path) -> MappedRun:
+    """The map, poses and input description of a run folder; MgslamError naming what is missing."""
+    root = Path(run_dir)
+    summary = read_run_summary(root)
+    source = summary["input"]
     ply = root / MAP_NAME
     if not ply.is_file():
         raise MgslamError("no map.ply: the run had mapping off (--no-map) or no keyframes", root)
@@ -88,29 +101,18 @@ def load_run(run_dir: str | Path) -> MappedRun:
         opacities=torch.sigmoid(torch.as_tensor(p["opacity_logits"])),
         colours=torch.as_tensor(p["colours"]).clamp(0, 1),
     )
-    fx, fy, cx, cy = (float(v) for v in source["intrinsics"])
-    intr = Intrinsics(fx, fy, cx, cy, int(source["width"]), int(source["height"]))
+    intr = input_intrinsics(source)
     trajectory = read_tum(root / "trajectory.tum")
     kf_path = root / "keyframes.tum"
     kf = read_tum(kf_path) if kf_path.is_file() else Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
-    corrections = [np.eye(4)] * len(kf)
-    refined_path = root / REFINED_KEYFRAMES_NAME
-    if refined_path.is_file():
-        refined = read_tum(refined_path)
-        if len(refined) == len(kf):
-            corrections = [
-                r @ np.linalg.inv(k) for r, k in zip(refined.poses, kf.poses, strict=True)
-            ]
-    gains, biases = np.ones((len(kf), 3)), np.zeros((len(kf), 3))
-    exposure_path = root / EXPOSURE_NAME
-    if exposure_path.is_file():
-        try:
-            records = json.loads(exposure_path.read_text())["keyframes"]
-            if len(records) == len(kf):
-                gains = np.array([r["gain"] for r in records], dtype=np.float64)
-                biases = np.array([r["bias"] for r in records], dtype=np.float64)
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise MgslamError(f"unreadable exposures: {exc}", exposure_path) from None
+    refined = read_refined_keyframes(root, len(kf))
+    corrections = (
+        [np.eye(4)] * len(kf)
+        if refined is None
+        else [r @ np.linalg.inv(k) for r, k in zip(refined, kf.poses, strict=True)]
+    )
+    exposures = read_exposures(root, len(kf))
+    gains, biases = exposures or (np.ones((len(kf), 3)), np.zeros((len(kf), 3)))
     return MappedRun(
         root, summary, snap, intr, trajectory, kf.timestamps, corrections, gains, biases
     )

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mgslam.atomic import write_json
+from mgslam.errors import MgslamError
 from mgslam.mapping.mapper import Mapper
-from mgslam.trajectory import Trajectory, write_tum
+from mgslam.trajectory import Trajectory, read_tum, write_tum
 
 MAP_NAME = "map.ply"
 REFINED_KEYFRAMES_NAME = "keyframes_refined.tum"
@@ -41,6 +45,33 @@ def write_map_outputs(mapper: Mapper, out_dir: Path) -> dict[str, str]:
         )
         written["exposure"] = EXPOSURE_NAME
     return written
+
+
+def read_refined_keyframes(root: Path, keyframes: int) -> np.ndarray | None:
+    """The map-refined keyframe poses (keyframes, 4, 4) of a run folder, or None where it has
+    none for its ``keyframes`` keyframes."""
+    path = root / REFINED_KEYFRAMES_NAME
+    if not path.is_file():
+        return None
+    refined = read_tum(path)
+    return refined.poses if len(refined) == keyframes else None
+
+
+def read_exposures(root: Path, keyframes: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-keyframe gains and biases (each (keyframes, 3)) of a run folder, or None where it has
+    none for its ``keyframes`` keyframes; MgslamError where the file is unreadable."""
+    path = root / EXPOSURE_NAME
+    if not path.is_file():
+        return None
+    try:
+        records = json.loads(path.read_text())["keyframes"]
+        if len(records) != keyframes:
+            return None
+        gains = np.array([r["gain"] for r in records], dtype=np.float64).reshape(-1, 3)
+        biases = np.array([r["bias"] for r in records], dtype=np.float64).reshape(-1, 3)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise MgslamError(f"unreadable exposures: {exc}", path) from None
+    return gains, biases
 
 
 def finish_map(

@@ -11,7 +11,6 @@ rendered every so often (at 1/2 resolution) to show whether the map generalizes.
 from __future__ import annotations
 
 import csv
-import json
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -23,22 +22,23 @@ import numpy as np
 import torch
 
 from mgslam.atomic import atomic_open, write_json
-from mgslam.camera import Intrinsics
 from mgslam.config import load_config
 from mgslam.errors import MgslamError
 from mgslam.mapping.cameras import nearest_index
+from mgslam.mapping.evaluation import input_intrinsics, read_run_summary
 from mgslam.mapping.gaussians import GaussianMap
 from mgslam.mapping.losses import psnr
 from mgslam.mapping.mapper import Mapper
 from mgslam.mapping.outputs import (
-    EXPOSURE_NAME,
     MAP_NAME,
     REFINED_KEYFRAMES_NAME,
+    read_exposures,
+    read_refined_keyframes,
     write_map_outputs,
 )
 from mgslam.mapping.ply import read_ply
 from mgslam.mapping.views import render_snapshot, scaled_intrinsics
-from mgslam.trajectory import read_tum
+from mgslam.trajectory import Trajectory, read_tum
 
 CURVE_CSV = "map_refinement.csv"
 CURVE_PNG = "map_refinement.png"
@@ -66,17 +66,9 @@ class Curve:
 
 
 def _read_summary(root: Path) -> dict[str, Any]:
-    path = root / "summary.json"
     if not root.is_dir():
         raise MgslamError("no such run folder", root)
-    if not path.is_file():
-        raise MgslamError("not a run folder (no summary.json)", root)
-    try:
-        summary = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise MgslamError(f"unreadable summary: {exc}", path) from None
-    if not isinstance(summary, dict) or not isinstance(summary.get("input"), dict):
-        raise MgslamError("summary has no input record (run made by an older mgslam)", path)
+    summary = read_run_summary(root)
     for name in ("keyframes.tum", "trajectory.tum"):
         if not (root / name).is_file():
             raise MgslamError(f"incomplete run: no {name}", root)
@@ -119,23 +111,25 @@ class MapRefinement:
         cfg.update(overrides or {})
         # the run's final refinement schedule, for a map whose optimizer state is gone
         cfg["final_lr_start"], cfg["final_lr_end"] = cfg["refine_lr_start"], cfg["refine_lr_end"]
-        fx, fy, cx, cy = (float(v) for v in source["intrinsics"])
-        self.intr = Intrinsics(fx, fy, cx, cy, int(source["width"]), int(source["height"]))
+        self.intr = input_intrinsics(source)
         seed = int(config.get("run", {}).get("seed", 0))
         self.mapper = Mapper(cfg, self.intr, threaded=False, seed=seed, device=device)
         self.keyframes = read_tum(self.root / "keyframes.tum")
         if len(self.keyframes) == 0:
             raise MgslamError("the run has no keyframes to refine a map from", self.root)
         self.from_scratch = not (self.root / MAP_NAME).is_file()
-        self._load_views(source)
-        self.held_out = self._held_out(source, held_out)
+        trajectory = read_tum(self.root / "trajectory.tum")
+        held = self._held_out_frames(trajectory, held_out)
+        stamps = np.concatenate([self.keyframes.timestamps, trajectory.timestamps[held]])
+        images = dict(frames_by_time(source, stamps))  # one pass over the input
+        self._load_views(images, source)
+        self.held_out = self._held_out(trajectory, held, images)
         self.curve = Curve()
 
     # set-up -----------------------------------------------------------------------------------
-    def _load_views(self, source: dict[str, Any]) -> None:
+    def _load_views(self, images: dict[float, Any], source: dict[str, Any]) -> None:
         kf_stamps = self.keyframes.timestamps
         patches = self._patches()
-        images = dict(frames_by_time(source, kf_stamps))
         missing = [t for t in kf_stamps if float(t) not in images]
         if missing:
             raise MgslamError(
@@ -195,38 +189,40 @@ class MapRefinement:
     def _load_cameras(self) -> None:
         """Start from an earlier refinement's exposures and pose corrections where present."""
         cams = self.mapper.cameras
-        refined_path = self.root / REFINED_KEYFRAMES_NAME
-        if cams.refine_poses and refined_path.is_file():
-            refined = read_tum(refined_path)
-            if len(refined) == len(self.keyframes):
-                for i, (r, k) in enumerate(zip(refined.poses, self.keyframes.poses, strict=True)):
-                    cams.set_correction(i, np.linalg.inv(r) @ k)
-        exposure_path = self.root / EXPOSURE_NAME
-        if cams.exposure_mode != "none" and exposure_path.is_file():
-            records = json.loads(exposure_path.read_text()).get("keyframes", [])
-            if len(records) == len(self.keyframes):
-                for i, rec in enumerate(records):
-                    cams.set_exposure(i, np.asarray(rec["gain"]), np.asarray(rec["bias"]))
+        n = len(self.keyframes)
+        refined = read_refined_keyframes(self.root, n) if cams.refine_poses else None
+        if refined is not None:
+            for i, (r, k) in enumerate(zip(refined, self.keyframes.poses, strict=True)):
+                cams.set_correction(i, np.linalg.inv(r) @ k)
+        exposures = read_exposures(self.root, n) if cams.exposure_mode != "none" else None
+        if exposures is not None:
+            for i, (gain, bias) in enumerate(zip(*exposures, strict=True)):
+                cams.set_exposure(i, gain, bias)
 
-    def _held_out(self, source: dict[str, Any], count: int) -> HeldOut:
-        traj = read_tum(self.root / "trajectory.tum")
+    def _held_out_frames(self, trajectory: Trajectory, count: int) -> list[int]:
+        """Up to ``count`` trajectory indices of frames between keyframes, spread evenly."""
         kf = self.keyframes.timestamps
-        others = [i for i, t in enumerate(traj.timestamps) if np.abs(kf - t).min() > 1e-4]
+        others = [i for i, t in enumerate(trajectory.timestamps) if np.abs(kf - t).min() > 1e-4]
         if count <= 0 or not others:
-            return HeldOut([], [], [])
-        pick = [others[int(j)] for j in np.unique(np.linspace(0, len(others) - 1, count).round())]
-        stamps = traj.timestamps[pick]
+            return []
+        return [others[int(j)] for j in np.unique(np.linspace(0, len(others) - 1, count).round())]
+
+    def _held_out(
+        self, trajectory: Trajectory, pick: list[int], images: dict[float, Any]
+    ) -> HeldOut:
+        """The picked frames at 1/HELD_OUT_DOWNSCALE (those the input still has)."""
         small = scaled_intrinsics(self.intr, HELD_OUT_DOWNSCALE)
-        images = {}
-        for t, frame in frames_by_time(source, stamps):
-            img = cv2.resize(frame.image, (small.width, small.height), interpolation=cv2.INTER_AREA)
-            images[t] = torch.as_tensor(img, dtype=torch.float32) / 255.0
-        keep = [j for j, t in enumerate(stamps) if float(t) in images]
-        return HeldOut(
-            [float(stamps[j]) for j in keep],
-            [traj.poses[pick[j]] for j in keep],
-            [images[float(stamps[j])] for j in keep],
-        )
+        out = HeldOut([], [], [])
+        for i in pick:
+            t = float(trajectory.timestamps[i])
+            if t not in images:
+                continue
+            image = images[t].image
+            img = cv2.resize(image, (small.width, small.height), interpolation=cv2.INTER_AREA)
+            out.timestamps.append(t)
+            out.poses.append(trajectory.poses[i])
+            out.images.append(torch.as_tensor(img, dtype=torch.float32) / 255.0)
+        return out
 
     # refinement -------------------------------------------------------------------------------
     def held_out_psnr(self) -> float | None:
